@@ -19,7 +19,7 @@ pipelines are warmed up first (one untimed build, two untimed reference samples)
 
 Usage::
 
-    .venv/bin/python bench/bench_build.py [--scenes 2] [--duration 6] [--seed 0] [--repeats 1]
+    .venv/bin/python bench/bench_build.py [--scenes 2] [--duration 20] [--seed 0] [--repeats 1]
         [--work bench/_work/build]
 """
 from __future__ import annotations
@@ -158,7 +158,8 @@ def timed_build(dataroot: Path, out: Path, workers: int) -> tuple[float, float, 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=2)
-    ap.add_argument("--duration", type=float, default=6.0)
+    ap.add_argument("--duration", type=float, default=20.0,
+                    help="seconds per scene (20 = a nuScenes scene: 40 samples, so per-scene costs weigh as there)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=ROOT / "bench" / "_work" / "build")
     ap.add_argument("--reference-samples", type=int, default=0, help="samples for the reference (0 = all)")

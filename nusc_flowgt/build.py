@@ -332,6 +332,8 @@ class SceneResult:
     scene: str
     sha256: str
     samples: int
+    #: The shard's index as :func:`nusc_flowgt.io.read_shard_index` reads it (so the infos need no re-read).
+    index: dict[str, Any] | None = None
 
 
 def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -> SceneResult:
@@ -369,7 +371,7 @@ def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -
         raise
     finally:
         blosc.set_nthreads(threads)
-    return SceneResult(scene=plan.scene_name, sha256=digest, samples=n)
+    return SceneResult(scene=plan.scene_name, sha256=digest, samples=n, index=writer.index)
 
 
 # ---------------------------------------------------------------- output folder state
@@ -615,8 +617,12 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
     if progress:
         progress(BuildProgress("build", finished_samples, total_samples))
 
+    indexes: dict[str, dict[str, Any]] = {}
+
     def record(res: SceneResult) -> None:
         sha[res.scene] = res.sha256
+        if res.index is not None:
+            indexes[res.scene] = res.index
         _append_journal(out, {"scene": res.scene, "sha256": res.sha256, **key(res.scene)})
 
     counter = [finished_samples]
@@ -636,7 +642,7 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
     shard_entries = []
     for i, p in enumerate(active):
         rel = shard_rel[p.scene_name]
-        index = read_shard_index(out / rel)
+        index = indexes.pop(p.scene_name, None) or read_shard_index(out / rel)  # read back: reused shards
         rows = _infos_rows(p, rel, index, set(skips[p.scene_name]))
         rows_by_split[p.split].extend(rows)
         shard_entries.append({

@@ -294,6 +294,8 @@ class ShardWriter:
                                                      codec.point_chunk, codec, _fill(spec["dtype"]))
         self.instances: dict[str, list[np.ndarray]] = {s["name"]: [] for s in shard_arrays("instance")}
         self.samples: list[ShardSampleRecord] = []
+        #: After :meth:`finish`: the shard's index (as :func:`read_shard_index` returns it).
+        self.index: dict[str, Any] | None = None
         self.n_points = 0
         self.n_instances = 0
 
@@ -352,7 +354,10 @@ class ShardWriter:
         }
 
     def finish(self) -> str:
-        """Write the remaining rows and the metadata, fsync and rename the shard; returns its sha256."""
+        """Write the remaining rows and the metadata, fsync and rename the shard; returns its sha256.
+
+        Afterwards :attr:`index` holds what :func:`read_shard_index` would read back from the file.
+        """
         meta: dict[str, tuple[tuple[int, ...], tuple[int, ...], str, Any, Any]] = {}
         for spec in shard_arrays("point"):
             stream = self.points[spec["name"]]
@@ -373,8 +378,13 @@ class ShardWriter:
             stream.finish()
             meta[spec["name"]] = (shape, (self.codec.instance_chunk,) + shape[1:], spec["dtype"],
                                   _fill(spec["dtype"]), self.codec.zarr_codec(np.dtype(spec["dtype"]), spec["name"]))
-        self.out.put_metadata(meta, {**self.attributes, "sample_tokens": [s.token for s in self.samples]})
+        attrs = {**self.attributes, "sample_tokens": [s.token for s in self.samples]}
+        self.out.put_metadata(meta, attrs)
         self.out.close()
+        self.index = {"attrs": json.loads(json.dumps(attrs)),
+                      **{name: np.asarray(data[name] if data[name] is not None else np.zeros(meta[name][0]),
+                                          dtype=meta[name][2]).reshape(meta[name][0])
+                         for name in _INDEX_ARRAYS + tuple(s["name"] for s in shard_arrays("sample"))}}
         digest = self.out.sha256
         os.replace(self.tmp_zip, self.final_path)
         fsync_dir(self.final_path.parent)
@@ -445,6 +455,10 @@ def open_shard(path: Path | str) -> tuple[Any, Any]:
     return zarr.open_group(store, mode="r"), store
 
 
+#: The per-instance arrays of a shard's index (:func:`read_shard_index`, :attr:`ShardWriter.index`).
+_INDEX_ARRAYS: Final[tuple[str, ...]] = ("boxes", "dynamic", "displacement", "annotated", "num_points")
+
+
 def read_shard_index(path: Path | str) -> dict[str, Any]:
     """A shard's attributes and per-sample and per-instance arrays (everything but the per-point rows
     and the per-(instance, sweep) arrays), as numpy arrays under their schema names."""
@@ -453,7 +467,7 @@ def read_shard_index(path: Path | str) -> dict[str, Any]:
         out: dict[str, Any] = {"attrs": dict(group.attrs)}
         for spec in shard_arrays("sample"):
             out[spec["name"]] = group[spec["name"]][...]
-        for name in ("boxes", "dynamic", "displacement", "annotated", "num_points"):
+        for name in _INDEX_ARRAYS:
             out[name] = group[name][...]
         return out
     finally:

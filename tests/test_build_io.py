@@ -8,7 +8,7 @@ import pytest
 import zarr
 import zarr.storage
 
-from nusc_flowgt.io import ShardCodec, ShardWriter, time_lag_seconds
+from nusc_flowgt.io import ShardCodec, ShardWriter, read_shard_index, time_lag_seconds
 from nusc_flowgt.schema import array_shape, shard_arrays, sha256_file
 
 K = 3
@@ -64,6 +64,19 @@ def test_round_trip_with_edge_and_empty_chunks(tmp_path: Path, chunk: int) -> No
     np.testing.assert_array_equal(g["num_dropped_points"][...], [0, 1, 2, 3])
     lag = g["sweep_time_lag"][...]
     assert lag.shape == (4, K) and np.all(lag[:, 0] == 0) and np.all(np.isnan(lag[:, 1:]))
+    _assert_index_equals_file(w, path)
+
+
+def _assert_index_equals_file(w: ShardWriter, path: Path) -> None:
+    """The writer's in-memory index (what the build's infos use) is what read_shard_index reads back."""
+    back = read_shard_index(path)
+    assert w.index is not None and set(w.index) == set(back)
+    assert w.index["attrs"] == back["attrs"]
+    for name, want in back.items():
+        if name != "attrs":
+            got = w.index[name]
+            assert got.dtype == want.dtype and got.shape == want.shape, name
+            np.testing.assert_array_equal(got, want, err_msg=name)
 
 
 def test_same_content_same_bytes_and_empty_shard(tmp_path: Path) -> None:
@@ -77,6 +90,7 @@ def test_same_content_same_bytes_and_empty_shard(tmp_path: Path) -> None:
     assert digests[0] == digests[1]
     w = ShardWriter(tmp_path / "empty.zarr.zip", K, ShardCodec(), {"scene_name": "s"})
     w.finish()
+    _assert_index_equals_file(w, tmp_path / "empty.zarr.zip")
     g = zarr.open_group(zarr.storage.ZipStore(tmp_path / "empty.zarr.zip", mode="r"), mode="r")
     assert g["xyz"].shape == (0, 3) and g["motions"].shape == (0, K, 4, 4)
 
