@@ -1,9 +1,12 @@
-"""The fast arithmetic of the build against plain float64 formulas (known answers, no timing).
+"""The fast arithmetic of the build against plain formulas (known answers, no timing).
 
-* membership: float32 screening + float64 recheck gives the float64 answer, also within a few mm of
-  the faces of tilted boxes far from the origin (where the float32 test alone cannot decide);
-* flows: ``(R - I)(p - q) + (R q + t - q)`` in float32 equals ``R p + t - p`` in float64 to 2e-6 m;
-  a static box's flow is exactly 0;
+* membership (the compiled kernel): exactly the float64 test of ``assign_points_to_boxes``' docstring,
+  evaluated here in numpy point by point against every box: at the faces of tilted boxes far from
+  the origin, on the faces of axis-aligned boxes (one float step inside / outside), at near-ties,
+  for NaN / inf points and groups out of range, with huge coordinates and a grid of huge cells;
+* flows: ``(R - I)(p - q) + (R q + t - q)`` in float32 equals ``R p + t - p`` in float64 to 2e-6 m
+  and is the float32 formula of the docstrings to the bit; a static box's flow is exactly 0;
+  float32 and float64 points (and uint8 / int64 sweeps) give the same ground truth to the bit;
 * the per-sweep float32 transform equals the float64 one, also with a non-finite ring column;
 * the shard writer: cached zarr metadata equals zarr's own, the streamed sha256 equals the file's,
   the shuffle policy is what each zarr.json records.
@@ -24,41 +27,151 @@ from nusc_flowgt.build import _sweep_to_W
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import make_transform, quat_from_yaw, quat_to_rotmat
 from nusc_flowgt.gt import GTConfig, Track, assign_points_to_boxes, compute_sample_gt, point_flows
+from nusc_flowgt.gt.labels import FLOW_NOISE, MAX_GROUPS, TIE_TOLERANCE_M, _flow_table
 from nusc_flowgt.io import SHUFFLE_BY_ARRAY, ShardCodec, ShardWriter, time_lag_seconds
 from nusc_flowgt.schema import array_shape, shard_arrays, sha256_file
 
 
-def _slack64(p: np.ndarray, c: np.ndarray, r: np.ndarray, he: np.ndarray) -> np.ndarray:
-    """``(N, B)`` float64 ``min_a (he_a - |(R^T (p - c))_a|)`` of every point against every box."""
-    loc = np.einsum("bji,nbj->nbi", r, p[:, None, :] - c[None])
-    return np.min(he[None] - np.abs(loc), axis=2)
+def _slack_ref(p: np.ndarray, grp: np.ndarray, c: np.ndarray, r: np.ndarray, he: np.ndarray) -> np.ndarray:
+    """``(M, N)`` float64 ``min_a (he_a - |l_a|)`` of every point against box ``(m, grp[n])``, with the
+    docstring's operations in their order: ``d = p - c``, ``l_a = (R_0a d_0 + R_1a d_1) + R_2a d_2``."""
+    g = np.clip(grp, 0, c.shape[1] - 1)
+    rg = r[:, g]
+    with np.errstate(invalid="ignore", over="ignore"):                      # NaN / inf / huge points
+        d = np.asarray(p, dtype=np.float64)[None] - c[:, g]
+        s = [he[:, g, a] - np.abs((rg[..., 0, a] * d[..., 0] + rg[..., 1, a] * d[..., 1]) + rg[..., 2, a] * d[..., 2])
+             for a in range(3)]
+    return np.minimum(np.minimum(s[0], s[1]), s[2])
 
 
-def test_membership_is_the_float64_answer_at_the_faces_of_tilted_boxes_far_away() -> None:
+def _membership_ref(p: np.ndarray, grp: np.ndarray, c: np.ndarray, r: np.ndarray, half: np.ndarray,
+                    valid: np.ndarray, margin: float) -> np.ndarray:
+    """``assign_points_to_boxes`` by its docstring, brute force: every point against every box of its group."""
+    grp = np.asarray(grp, dtype=np.int64)
+    slack = _slack_ref(p, grp, c, r, half + margin)
+    ok_group = (grp >= 0) & (grp < c.shape[1])
+    inside = (slack >= 0) & valid[:, np.clip(grp, 0, c.shape[1] - 1)] & ok_group[None]   # NaN: never inside
+    depth = np.where(inside, slack - margin, -np.inf)
+    win = inside & (depth >= depth.max(axis=0) - TIE_TOLERANCE_M)
+    return np.where(inside.any(axis=0), np.argmax(win, axis=0), -1)
+
+
+def _tilted_boxes(rng: np.random.Generator, b: int, g: int, origin: list[float], spread: float = 40.0
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(b, g, 3)`` centers within ``spread`` m of ``origin``, ``(b, g, 3, 3)`` rotations (half of the boxes yaw and up to
+    0.2 rad of roll, as on a road; the others any 3D rotation), ``(b, g, 3)`` half sizes."""
+    c = np.array(origin) + rng.uniform(-spread, spread, (b, g, 3)) * [1, 1, 0.02]
+    road = [Quaternion(axis=[0, 0, 1], angle=rng.uniform(-3, 3)) * Quaternion(axis=[1, 0, 0],
+                                                                              angle=rng.uniform(-0.2, 0.2))
+            for _ in range(b * g - b * g // 2)]
+    free = [Quaternion(rng.normal(size=4)).normalised for _ in range(b * g // 2)]
+    r = quat_to_rotmat(np.array([q.q for q in road + free])).reshape(b, g, 3, 3)
+    return c, r, rng.uniform(0.3, 3.0, (b, g, 3))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("origin,spread", [([420.0, -310.0, 2.0], 40.0), ([0.5, -0.3, 0.2], 1.0)])
+def test_membership_is_the_float64_test_exactly_at_the_faces_of_tilted_boxes(dtype: type, origin: list[float],
+                                                                             spread: float) -> None:
+    """Far from the origin float32 cannot decide near the faces; near it (coordinates of a few m) the
+    float64 rounding of the sums decides: the kernel must do the docstring's operations in its order."""
     rng = np.random.default_rng(5)
-    b, margin = 12, 0.1
-    c = np.array([420.0, -310.0, 2.0]) + rng.uniform(-40, 40, (b, 3)) * [1, 1, 0.02]
-    r = np.stack([quat_to_rotmat((Quaternion(axis=[0, 0, 1], angle=rng.uniform(-3, 3))
-                                  * Quaternion(axis=[1, 0, 0], angle=rng.uniform(-0.2, 0.2))).q) for _ in range(b)])
-    half = rng.uniform(0.3, 3.0, (b, 3))
-    # Points on the enlarged faces, pushed in or out by 0 .. 3 mm, and deep inside; float32 (as the build).
-    box = rng.integers(0, b, 6000)
-    loc = rng.uniform(-1, 1, (6000, 3)) * (half[box] + margin)
-    axis = rng.integers(0, 3, 6000)
-    sign = np.sign(loc[np.arange(6000), axis])
-    loc[np.arange(6000), axis] = sign * (half[box, axis] + margin + rng.uniform(-3e-3, 3e-3, 6000))
+    b, g, n, margin = 12, 2, 6000, 0.1
+    c, r, half = _tilted_boxes(rng, b, g, origin, spread)
+    # Points on the enlarged faces, pushed in or out by 0 .. 3 mm (and exactly on them), and deep inside.
+    box, grp = rng.integers(0, b, n), rng.integers(0, g, n)
+    loc = rng.uniform(-1, 1, (n, 3)) * (half[box, grp] + margin)
+    axis = rng.integers(0, 3, n)
+    sign = np.sign(loc[np.arange(n), axis])
+    push = np.where(rng.random(n) < 0.3, 0.0, rng.uniform(-3e-3, 3e-3, n))
+    loc[np.arange(n), axis] = sign * (half[box, grp, axis] + margin + push)
     loc[:1000] *= 0.5
-    pts = (np.einsum("nij,nj->ni", r[box], loc) + c[box]).astype(np.float32)
-    got = assign_points_to_boxes(pts, np.zeros(len(pts), np.uint8), c[:, None], r[:, None], half[:, None],
-                                 np.ones((b, 1), bool), margin)
-    slack = _slack64(pts.astype(np.float64), c, r, half + margin)
-    inside = slack >= 0
-    clear = np.all(np.abs(slack) > 1e-9, axis=1)                  # float64 itself is unambiguous there
-    single = clear & (inside.sum(1) <= 1)
-    expected = np.where(inside.any(1), np.argmax(inside, 1), -1)
-    near = np.abs(slack[np.arange(len(pts)), box]) < 1e-3          # where the float32 test cannot decide
-    assert single.sum() > 5500 and near[single].sum() > 1000 and np.sum(expected[single] == -1) > 1000
-    np.testing.assert_array_equal(got[single], expected[single])
+    pts = (np.einsum("nij,nj->ni", r[box, grp], loc) + c[box, grp]).astype(dtype)
+    valid = np.ones((b, g), bool)
+    valid[3, 1] = False
+    got = assign_points_to_boxes(pts, grp.astype(np.uint8), c, r, half, valid, margin)
+    np.testing.assert_array_equal(got, _membership_ref(pts, grp, c, r, half, valid, margin))
+    slack = _slack_ref(pts, grp, c, r, half + margin)[box, np.arange(n)]
+    assert np.sum(got == -1) > 500 and np.sum(got >= 0) > 2000
+    assert np.sum(np.abs(slack) < 1e-3) > 2000                    # where float32 arithmetic could not decide
+    if dtype == np.float64:
+        assert np.sum(np.abs(slack) < 1e-12) > 500                # decided by float64 rounding itself
+        assert np.sum(slack == 0) > 10                            # exactly on an enlarged face: inside
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_membership_on_the_faces_of_an_axis_aligned_box_one_float_step_in_and_out(dtype: type) -> None:
+    # Box centre (1000, -2000, 2), half sizes (2, 1, 0.25), margin 0.25: its enlarged faces lie exactly at
+    # x = 997.75 / 1002.25, y = -2001.25 / -1998.75, z = 1.5 / 2.5 (exact in float32 and float64), and
+    # p - c is exact near them (p within a factor 2 of c), so one float step decides.
+    c = np.array([[[1000.0, -2000.0, 2.0]]])
+    half = np.array([[[2.0, 1.0, 0.25]]])
+    on = np.array([[1002.25, -2000, 2], [997.75, -2000, 2], [1000, -1998.75, 2], [1000, -2001.25, 2],
+                   [1000, -2000, 2.5], [1000, -2000, 1.5], [1002.25, -1998.75, 2.5]], dtype=dtype)
+    outward = np.sign(on - c[0, 0]) * (np.abs(on - c[0, 0]) == half[0, 0] + 0.25)
+    inside_step = np.nextafter(on, (on - outward).astype(dtype))
+    outside_step = np.nextafter(on, (on + outward).astype(dtype))
+    pts = np.concatenate([on, inside_step, outside_step])
+    got = assign_points_to_boxes(pts, np.zeros(len(pts), np.uint8), c, np.eye(3)[None, None], half,
+                                 np.ones((1, 1), bool), 0.25)
+    np.testing.assert_array_equal(got, [0] * 14 + [-1] * 7)
+
+
+def test_membership_near_ties_within_the_tolerance_go_to_the_lower_index() -> None:
+    # Unit boxes (half size 1) at x = 0 and x = 1.5: a point at x = 0.75 + e is 0.25 - e deep in the first and
+    # 0.25 + e in the second (y = z = 0: depth 1 on those axes).
+    c = np.array([[[0.0, 0.0, 0.0]], [[1.5, 0.0, 0.0]]])
+    half = np.ones((2, 1, 3))
+    e = np.array([0.0, 0.2e-6, 0.45e-6, 0.6e-6, 2e-6, -2e-6, 0.01])
+    pts = np.stack([0.75 + e, np.zeros_like(e), np.zeros_like(e)], axis=1)
+    rot = np.broadcast_to(np.eye(3), (2, 1, 3, 3))
+    got = assign_points_to_boxes(pts, np.zeros(len(e), np.uint8), c, rot, half, np.ones((2, 1), bool), 0.0)
+    np.testing.assert_array_equal(got, [0, 0, 0, 1, 1, 0, 1])     # depth gap 2e: tie below 1e-6
+    got_swapped = assign_points_to_boxes(pts, np.zeros(len(e), np.uint8), c[::-1], rot, half,
+                                         np.ones((2, 1), bool), 0.0)
+    np.testing.assert_array_equal(got_swapped, [0, 0, 0, 0, 0, 1, 0])
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_membership_of_non_finite_points_and_groups_out_of_range_is_none(dtype: type) -> None:
+    c, half = np.zeros((1, 2, 3)), np.ones((1, 2, 3))
+    rot = np.broadcast_to(np.eye(3), (1, 2, 3, 3))
+    nan, inf = np.nan, np.inf
+    pts = np.array([[0.5, 0.5, 0.5], [nan, 0.5, 0.5], [0.5, nan, 0.5], [0.5, 0.5, nan], [0.5, 0.5, inf],
+                    [-inf, 0.5, 0.5], [inf, 0.5, 0.5], [0.5, -inf, 0.5], [nan, nan, nan]], dtype=dtype)
+    got = assign_points_to_boxes(pts, np.zeros(len(pts), np.uint8), c, rot, half, np.ones((1, 2), bool), 0.1)
+    np.testing.assert_array_equal(got, [0] + [-1] * 8)
+    inside = np.full((7, 3), 0.5, dtype=dtype)
+    grp = np.array([0, 1, 2, -1, 255, 256, 10 ** 12])                # only 0 and 1 are groups here
+    got_int = assign_points_to_boxes(inside, grp, c, rot, half, np.ones((1, 2), bool), 0.1)
+    np.testing.assert_array_equal(got_int, [0, 0, -1, -1, -1, -1, -1])
+    got_u8 = assign_points_to_boxes(inside[:5], np.array([0, 1, 2, 200, 255], np.uint8), c, rot, half,
+                                    np.ones((1, 2), bool), 0.1)
+    np.testing.assert_array_equal(got_u8, [0, 0, -1, -1, -1])
+    with pytest.raises(ValueError, match=f"at most {MAX_GROUPS} groups"):
+        assign_points_to_boxes(inside, grp, np.zeros((1, 256, 3)), np.broadcast_to(np.eye(3), (1, 256, 3, 3)),
+                               np.ones((1, 256, 3)), np.ones((1, 256), bool), 0.1)
+
+
+def test_membership_with_huge_coordinates_and_huge_cells() -> None:
+    """Boxes 4000 km apart (the grid's cells grow to km) and points up to 1e300 m away: still the exact test."""
+    rng = np.random.default_rng(9)
+    b, g, n, margin = 10, 2, 4000, 0.1
+    c, r, half = _tilted_boxes(rng, b, g, [0.0, 0.0, 0.0])
+    c[:5] += [3.0e6, -2.5e6, 0.0]
+    box, grp = rng.integers(0, b, n), rng.integers(0, g, n)
+    loc = rng.uniform(-1.1, 1.1, (n, 3)) * (half[box, grp] + margin)           # inside and just outside
+    pts = np.einsum("nij,nj->ni", r[box, grp], loc) + c[box, grp]
+    pts[:40] = rng.choice([1e300, -1e300, 1e30, -3e38, 7e15], (40, 3))
+    valid = np.ones((b, g), bool)
+    got = assign_points_to_boxes(pts, grp, c, r, half, valid, margin)
+    want = _membership_ref(pts, grp, c, r, half, valid, margin)
+    np.testing.assert_array_equal(got, want)
+    assert np.all(got[:40] == -1) and np.sum(want >= 0) > 2000 and np.sum(want[40:] == -1) > 600
+    with np.errstate(over="ignore"):
+        p32 = pts.astype(np.float32)                                         # ulp 0.25 m out there; 1e300 -> inf
+    np.testing.assert_array_equal(assign_points_to_boxes(p32, grp, c, r, half, valid, margin),
+                                  _membership_ref(p32, grp, c, r, half, valid, margin))
 
 
 @pytest.mark.parametrize("far", [False, True])
@@ -96,6 +209,69 @@ def test_point_flows_equal_the_float64_formula(far: bool) -> None:
     rtol = 8 * float(np.finfo(np.float32).eps) if far else 0.0   # a few float32 units of the result
     np.testing.assert_allclose(flow[ok], want[ok], atol=2e-6, rtol=rtol)
     assert np.all(flow[~ok] == 0)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_flow_kernel_is_the_float32_formula_of_the_flow_table_to_the_bit(dtype: type) -> None:
+    """``d = float32(p - q)``, ``o_a = ((T_a0 d_0 + T_a1 d_1) + T_a2 d_2) + delta_a`` in float32, 0 for rows
+    with no coefficient above FLOW_NOISE, validity from the motion: evaluated here op by op in numpy."""
+    from nusc_flowgt.gt import _kernels
+
+    rng = np.random.default_rng(11)
+    m, k, n = 6, 3, 6000
+    q = np.array([300.0, -220.0, 1.0]) + rng.uniform(-40, 40, (m, k, 3))
+    motions = np.broadcast_to(np.eye(4), (m, k, 4, 4)).copy()
+    for i in range(1, m):                                   # instance 0 is static (exact identity)
+        for j in range(k):
+            rot = Quaternion(axis=rng.normal(size=3), angle=rng.uniform(0, 0.5)).rotation_matrix
+            motions[i, j] = make_transform(rot, rng.uniform(-10, 10, 3))
+    motions[1, 1] = make_transform(np.eye(3), [FLOW_NOISE / 2, 0, 0])   # under the noise floor: static
+    valid = rng.random((m, k)) > 0.2
+    table, mv = _flow_table(motions, valid, q.reshape(-1, 3))
+    mk = rng.integers(-1, m * k, n).astype(np.int32)
+    pts = (q.reshape(-1, 3)[np.maximum(mk, 0)] + rng.normal(0, 2, (n, 3))).astype(dtype)
+    flow, fvalid = np.full((n, 3), np.nan, np.float32), np.zeros(n, bool)
+    _kernels.flows_into(pts, mk, table, mv, flow, fvalid)
+    t = table[np.maximum(mk, 0)]
+    d = (pts.astype(np.float64) - t[:, 12:15]).astype(np.float32) if dtype == np.float64 else pts - t[:, 12:15]
+    want = np.empty((n, 3), np.float32)
+    for a in range(3):
+        o = t[:, 3 * a] * d[:, 0]
+        o = o + t[:, 3 * a + 1] * d[:, 1]
+        o = o + t[:, 3 * a + 2] * d[:, 2]
+        want[:, a] = o + t[:, 9 + a]
+    fg = mk >= 0
+    want[~fg | (t[:, 15] == 0)] = 0
+    assert want.dtype == np.float32 and np.sum(fg & (t[:, 15] == 0)) > 300 and np.sum(want != 0) > 3000
+    np.testing.assert_array_equal(flow, want)
+    np.testing.assert_array_equal(fvalid, ~fg | valid.reshape(-1)[np.maximum(mk, 0)])
+
+
+def test_float32_and_float64_points_and_any_int_sweeps_give_the_same_gt_to_the_bit() -> None:
+    """float32 points are widened exactly for membership, and ``float32(p - q)`` is the same whether the
+    difference is taken in float32 or in float64 (double rounding 53 -> 24 bits is innocuous)."""
+    t_key = 1_533_151_603_547_590
+    g_T_w = make_transform(quat_to_rotmat(quat_from_yaw(0.8)), [612.0, 1804.5, 1.9])
+    times = t_key + 500_000 * np.array([-2, -1, 0, 1])
+    rng = np.random.default_rng(12)
+    tracks, pts = [], []
+    for i in range(6):                                     # moving and turning cars, 50 .. 300 m away
+        c0 = (g_T_w @ np.r_[rng.uniform(-300, 300, 2), -0.9, 1.0])[:3]
+        v = np.r_[rng.uniform(-12, 12, 2), 0.0] * (i % 3 != 0)
+        yaw0, rate = rng.uniform(-3, 3), rng.uniform(-0.6, 0.6)
+        dt = (times - t_key) * 1e-6
+        tracks.append(Track(times, c0 + dt[:, None] * v, quat_from_yaw(yaw0 + rate * dt),
+                            np.tile([1.9, 4.6, 1.7], (4, 1))))
+        c_w = (np.linalg.inv(g_T_w) @ np.r_[c0, 1.0])[:3]
+        pts.append(c_w + rng.uniform(-3, 3, (800, 3)) * [1, 1, 0.6])
+    p32 = np.concatenate(pts).astype(np.float32)
+    sweep = rng.integers(0, 10, len(p32)).astype(np.uint8)
+    args = (t_key - 50_000 * np.arange(10), g_T_w, tracks, np.ones(6, bool), 10, GTConfig())
+    a = compute_sample_gt(p32, sweep, *args)
+    b = compute_sample_gt(p32.astype(np.float64), sweep.astype(np.int64), *args)
+    assert np.sum(a.instance >= 0) > 400 and np.sum(a.instance == -1) > 2000 and np.abs(a.flow).max() > 1
+    for name in ("instance", "segment", "flow", "flow_valid", "num_points", "motions", "dynamic"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
 def test_a_static_box_has_exactly_zero_flow() -> None:

@@ -90,7 +90,7 @@ def test_box_turning_in_place_far_from_origin_is_static_with_a_large_R_translati
     rate = 1.0                                               # rad/s: 26 degrees over the window
     center_fn, yaw_fn = (lambda t: c0), (lambda t: 0.5 + rate * t)
     tr = _track(T_KEY + HALF_S * np.array([-1, 0, 1]), center_fn, yaw_fn)
-    pts, sw, loc = _points_in_object(center_fn, yaw_fn, CAR, 30, np.random.default_rng(2))
+    pts, sw, _ = _points_in_object(center_fn, yaw_fn, CAR, 30, np.random.default_rng(2))
     gt = compute_sample_gt(pts, sw, SWEEP_TIMES, global_T_W, [tr], np.array([True]), K, GTConfig())
     assert not gt.dynamic[0] and gt.displacement[0] == pytest.approx(0.0, abs=1e-9)
     assert np.all(gt.segment == Segment.STATIC_FG)

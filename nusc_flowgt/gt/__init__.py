@@ -1,4 +1,5 @@
-"""Ground-truth math of a build (DESIGN.md section 3), pure numpy.
+"""Ground-truth math of a build (DESIGN.md section 3): numpy, with the per-point loops compiled by
+numba (:mod:`nusc_flowgt.gt._kernels`).
 
 * :mod:`nusc_flowgt.gt.interp` - boxes of an instance at the sweep times (:func:`boxes_at_times`).
 * :mod:`nusc_flowgt.gt.labels` - membership, rectification transforms, dynamic flag, segment, flow

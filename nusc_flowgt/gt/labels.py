@@ -10,6 +10,9 @@ DESIGN.md section 3; each definition has one function here, with its formula in 
 
 Frames: ``W`` is the keyframe LIDAR_TOP frame (DESIGN.md section 2); tracks are GLOBAL.
 
+The loops over the points (membership, labels, flows) are compiled (:mod:`nusc_flowgt.gt._kernels`,
+numba); the arithmetic of each is given in its function's docstring here.
+
 Instances and validity (the policy for objects that appear or vanish):
 
 * ``annotated[m]`` True: annotated at the keyframe ``t`` (a detection target). Its box at every
@@ -28,8 +31,9 @@ Instances and validity (the policy for objects that appear or vanish):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Final, Iterator, Sequence
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
@@ -38,6 +42,7 @@ from nusc_flowgt._types import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayFloat
 from nusc_flowgt.constants import BoxSource, Segment
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import inv_transform, make_transform, quat_to_rotmat, yaw_from_rotmat
+from nusc_flowgt.gt import _kernels
 from nusc_flowgt.gt.interp import INTERP_METHODS, OUTSIDE_POLICIES, PackedTracks, Track
 
 NDArrayI32 = npt.NDArray[np.int32]
@@ -46,19 +51,16 @@ NDArrayI32 = npt.NDArray[np.int32]
 TIE_TOLERANCE_M: Final[float] = 1e-6
 #: Smallest BEV cell of the membership prefilter grid, m.
 MIN_CELL_M: Final[float] = 1.0
-#: m added to each box's bounding rectangle in the prefilter grid (float32 safety; exactness is kept).
+#: m added to each box's bounding rectangle in the prefilter grid, so that the rounding of a point's
+#: cell can never drop a box it lies in (exactness is kept: the grid only lists candidates).
 CELL_PAD_M: Final[float] = 1e-3
 #: Upper bound on cells per group (sweep) of the prefilter grid; the cell grows for huge extents.
 MAX_CELLS_PER_GROUP: Final[int] = 1 << 17
-#: Float32 screening of the membership test: a pair is recomputed in float64 when its float32 slack
-#: is within this many float32 epsilons of the coordinates' magnitude of 0 (4x the rounding bound).
-F32_SCREEN_ULPS: Final[float] = 16.0
+#: Most groups (sweeps) of boxes :func:`assign_points_to_boxes` takes (groups are uint8 in the kernel).
+MAX_GROUPS: Final[int] = 255
 #: Coefficients of :func:`_flow_table` (``R - I`` entries, rad; ``R q + t - q``, m) below this are
 #: rounding noise (a static box's ``W_T_O(t) @ inv(W_T_O(t-k))`` is I to 1e-16) and count as 0.
 FLOW_NOISE: Final[float] = 1e-9
-#: Points per block of the membership pass and member points per block of the flow pass (a block's
-#: temporaries stay in the CPU cache, which is what bounds these passes).
-BLOCK_POINTS: Final[int] = 1 << 15
 
 
 @dataclass(frozen=True)
@@ -157,29 +159,79 @@ def assign_points_to_boxes(points: NDArrayFloat, group: NDArrayInt, centers: NDA
     rasterised into a grid of cells (at least :data:`MIN_CELL_M` m) per group; each point looks up
     its cell and is tested only against the boxes listed there.
 
-    Arithmetic (the result is that of the test above in float64): each (point, candidate box) pair
-    is first tested in float32; pairs whose float32 slack ``min_a (h_a + margin - |l_a|)`` lies
-    within a rigorous bound of its rounding error (:data:`F32_SCREEN_ULPS` float32 units of the
-    coordinates' magnitude) of 0, and the depths of points inside several boxes, are computed in
-    float64.
+    Arithmetic: one compiled pass over the points (:func:`~nusc_flowgt.gt._kernels.member_boxes`).
+    The test is evaluated for every (point, candidate box) pair in float64 (float32 points are
+    widened exactly): ``d = p - c``, ``l_a = (R_0a d_0 + R_1a d_1) + R_2a d_2``, inside when
+    ``min_a (h_a + margin - |l_a|) >= 0``, the depth that value ``- margin``. The cell lookup is
+    float64 too; the grid's padding (:data:`CELL_PAD_M`) makes its rounding harmless.
 
     Args:
-        points: ``(N, 3)`` points in the frame of the boxes (e.g. W).
-        group: ``(N,)`` ints, each point's group (sweep index); points of a group ``>= G`` or
-            with non-finite coordinates belong to no box.
+        points: ``(N, 3)`` (or ``(N, >=3)``) points in the frame of the boxes (e.g. W); float32
+            and float64 are used as given, other dtypes as float64.
+        group: ``(N,)`` ints, each point's group (sweep index); points of a group ``>= G`` (or
+            negative) or with non-finite coordinates belong to no box.
         centers: ``(M, G, 3)`` box centers. rotations: ``(M, G, 3, 3)`` ``frame_R_box``.
         half_extents: ``(M, G, 3)`` half sizes along the box axes ``(l/2, w/2, h/2)``.
-        valid: ``(M, G)`` bool, which boxes exist.
+        valid: ``(M, G)`` bool, which boxes exist; ``G <= 255`` (:data:`MAX_GROUPS`).
         margin: m, pushed out on every face.
 
     Returns:
         ``(N,)`` int32 box index ``m``, -1 for none.
     """
-    out = np.full(np.asarray(points).shape[0], -1, dtype=np.int32)
-    g_count = np.asarray(valid).shape[1]
-    for pt, mg, _ in _member_blocks(points, group, centers, rotations, half_extents, valid, margin):
-        out[pt] = mg // g_count
+    pts = _kernel_points(points)
+    n = pts.shape[0]
+    m, g_count = np.asarray(valid).shape
+    grp = _kernel_groups(group, g_count)
+    if grp.shape != (n,):
+        raise ValueError(f"group must be ({n},), got {grp.shape}")
+    out = np.full(n, -1, dtype=np.int32)
+    grid, box_id = _box_grid(centers, rotations, half_extents, valid, margin,
+                             np.repeat(np.arange(m, dtype=np.int32), g_count).reshape(m, g_count))
+    if grid is not None and n:
+        _kernels.member_boxes(pts, grp, *grid.kernel_args(), box_id, out)
     return out
+
+
+def _kernel_points(points: NDArrayFloat) -> NDArrayFloat:
+    """``(N, D >= 3)`` C-contiguous float32 (as given) or float64 (anything else) points for the kernels."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"points must be (N, >=3), got {pts.shape}")
+    if pts.dtype != np.float32 and pts.dtype != np.float64:
+        pts = pts.astype(np.float64)
+    return np.ascontiguousarray(pts)
+
+
+def _kernel_groups(group: NDArrayInt, groups: int) -> NDArrayU8:
+    """``(N,)`` C-contiguous uint8 groups for the kernels: uint8 as given, other ints with every value
+    outside ``[0, groups)`` (no box) mapped to 255, which is outside too (``groups <= 255``)."""
+    grp = np.asarray(group).reshape(-1)
+    if groups > MAX_GROUPS:
+        raise ValueError(f"at most {MAX_GROUPS} groups (sweeps) of boxes, got {groups}")
+    if grp.dtype != np.uint8:
+        grp = np.where((grp >= 0) & (grp < groups), grp, MAX_GROUPS).astype(np.uint8)
+    return np.ascontiguousarray(grp)
+
+
+def _box_grid(centers: NDArrayFloat, rotations: NDArrayFloat, half_extents: NDArrayFloat, valid: NDArrayBool,
+              margin: float, label: NDArrayI32) -> tuple[_BoxGrid | None, NDArrayI32]:
+    """The prefilter grid of the valid boxes of :func:`assign_points_to_boxes` (None if there is none)
+    and ``(B,)`` int32 ``label[m, g]`` of each of its boxes (what the kernels write for a member point).
+
+    Args:
+        centers, rotations, half_extents, valid, margin: as :func:`assign_points_to_boxes`.
+        label: ``(M, G)`` int32.
+    """
+    g_count = np.asarray(valid).shape[1]
+    flat = np.flatnonzero(valid)                 # m-major: ties resolve to the lower m
+    box_id = np.ascontiguousarray(np.asarray(label, dtype=np.int32).reshape(-1)[flat])
+    if flat.size == 0:
+        return None, box_id
+    grid = _BoxGrid.build(np.asarray(centers, dtype=np.float64).reshape(-1, 3)[flat],
+                          np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)[flat],
+                          np.asarray(half_extents, dtype=np.float64).reshape(-1, 3)[flat], float(margin),
+                          flat % g_count, g_count)
+    return grid, box_id
 
 
 @dataclass(frozen=True)
@@ -187,21 +239,20 @@ class _BoxGrid:
     """The prefilter of :func:`assign_points_to_boxes`: boxes rasterised into a BEV grid per group.
 
     Cells ``1..nx`` x ``1..ny`` of each group cover the boxes' bounding rectangles; a border of
-    empty cells (index 0 and ``nx + 1`` / ``ny + 1``) and an empty extra group ``G`` take every
-    point that cannot be in a box. ``B`` boxes (the valid ``(m, g)``, m-major); a cell's key is
-    ``(g * (nx + 2) + ix) * (ny + 2) + iy``.
+    empty cells (index 0 and ``nx + 1`` / ``ny + 1``, where cell indices are clipped) and an empty
+    extra group ``G`` take every point that cannot be in a box. ``B`` boxes (the valid ``(m, g)``,
+    m-major); a cell's key is ``(g * (nx + 2) + ix) * (ny + 2) + iy``.
 
     Attributes:
         x0, y0, cell: grid origin (m; cell 0 starts there) and cell size (m). nx, ny, groups: sizes.
-        counts: ``((G + 1) * cells,)`` int32 candidate boxes per cell. cell_box: ``(same,)`` intp
-            the box of a cell with one candidate, -1 for none, -2 for several. starts: ``(same,)``
-            intp the first position of a cell's candidates in ``pair_box``.
-        pair_box: ``(pairs,)`` box of each (cell, box) pair, by cell then by ascending box.
-        group_offset: ``(256,)`` intp ``g * cells`` for uint8 groups (``G * cells`` past ``G``).
-        c, r, he: ``(B, 3)``, ``(B, 3, 3)``, ``(B, 3)`` float64 centers, ``frame_R_box``, half
-            extents plus margin. table: ``(B, 15)`` float32 ``c, R (row-major), he``.
-        coord: an upper bound of ``max ||c||_1 + max |x| + max |y| + he_max`` over boxes and the
-            points of occupied cells (``|z|`` of the points is added per block).
+        group_offset: ``(256,)`` int64 ``g * cells`` of each uint8 group (``G * cells`` past ``G``).
+        cell_box: ``((G + 1) * cells,)`` int32 the candidates of each cell: -1 none, ``b >= 0`` the
+            one box, ``-2 - j`` several: ``multi_box[multi_start[j] : multi_start[j + 1]]``.
+        multi_start: ``(J + 1,)`` int32. multi_box: ``(pairs,)`` int32 boxes of the cells with several
+            candidates, by cell then ascending box.
+        box: ``(B, 16)`` float64 rows ``c, R^T (row-major), he, 0``: centers, ``frame_R_box``
+            transposed, half extents plus margin.
+        margin: m, the margin inside ``he``.
     """
 
     x0: float
@@ -210,21 +261,20 @@ class _BoxGrid:
     nx: int
     ny: int
     groups: int
-    counts: npt.NDArray[np.int32]
-    cell_box: npt.NDArray[np.intp]
-    starts: npt.NDArray[np.intp]
-    pair_box: npt.NDArray[np.intp]
-    group_offset: npt.NDArray[np.intp]
-    c: NDArrayF64
-    r: NDArrayF64
-    he: NDArrayF64
-    table: NDArrayF32
-    coord: float
+    group_offset: npt.NDArray[np.int64]
+    cell_box: NDArrayI32
+    multi_start: NDArrayI32
+    multi_box: NDArrayI32
+    box: NDArrayF64
+    margin: float
 
     @classmethod
-    def build(cls, c: NDArrayF64, r: NDArrayF64, he: NDArrayF64, box_g: NDArrayInt, groups: int) -> "_BoxGrid":
-        """Grid of boxes ``c, r, he`` (``(B, ...)`` float64) of groups ``box_g`` ``(B,)`` in ``[0, groups)``."""
-        # BEV half extents of the rotated enlarged boxes, padded so that float32 rounding of a point's
+    def build(cls, c: NDArrayF64, r: NDArrayF64, half: NDArrayF64, margin: float, box_g: NDArrayInt,
+              groups: int) -> _BoxGrid:
+        """Grid of boxes ``c, r, half`` (``(B, ...)`` float64) enlarged by ``margin``, of groups ``box_g``
+        ``(B,)`` in ``[0, groups)``."""
+        he = half + margin
+        # BEV half extents of the rotated enlarged boxes, padded so that the rounding of a point's
         # cell can never drop a box it lies in.
         ex = np.sum(np.abs(r[:, 0, :]) * he, axis=1) + CELL_PAD_M
         ey = np.sum(np.abs(r[:, 1, :]) * he, axis=1) + CELL_PAD_M
@@ -235,167 +285,23 @@ class _BoxGrid:
         ny = int((y1 - y0) // cs) + 1
         nyb = ny + 2
         ncell = (nx + 2) * nyb
-        # Cells covered by each box's bounding rectangle -> (cell key, box) pairs, box-major.
+        # Cells covered by each box's bounding rectangle (ascending box in each cell: ties go to the lower m).
         ix0 = np.floor((c[:, 0] - ex - x0) / cs).astype(np.int64) + 1
         ix1 = np.minimum(np.floor((c[:, 0] + ex - x0) / cs).astype(np.int64) + 1, nx)
         iy0 = np.floor((c[:, 1] - ey - y0) / cs).astype(np.int64) + 1
         iy1 = np.minimum(np.floor((c[:, 1] + ey - y0) / cs).astype(np.int64) + 1, ny)
-        wx, wy = ix1 - ix0 + 1, iy1 - iy0 + 1
-        per_box = wx * wy
-        pair_box = np.repeat(np.arange(c.shape[0]), per_box)
-        local = np.arange(per_box.sum()) - np.repeat(np.cumsum(per_box) - per_box, per_box)
-        pwy = wy[pair_box]
-        pair_key = (box_g[pair_box] * ncell + (ix0[pair_box] + local // pwy) * nyb + iy0[pair_box] + local % pwy)
-        order = np.argsort(pair_key, kind="stable")  # stable: boxes stay in ascending m inside a cell
-        pair_box = pair_box[order]
-        sorted_key = pair_key[order]
-        first = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
-        cells = sorted_key[first]
-        size = (groups + 1) * ncell
-        counts = np.zeros(size, dtype=np.int32)
-        counts[cells] = np.diff(np.r_[first, sorted_key.size])
-        starts = np.zeros(size, dtype=np.intp)
-        starts[cells] = first
-        cell_box = np.full(size, -1, dtype=np.intp)
-        cell_box[cells] = np.where(counts[cells] == 1, pair_box[first], -2)
-        group_offset = np.minimum(np.arange(256), groups).astype(np.intp) * ncell
-        table = np.concatenate([c, r.reshape(-1, 9), he], axis=1).astype(np.float32)
-        coord = (float(np.max(np.abs(c).sum(axis=1))) + max(abs(x0), abs(x0 + (nx + 1) * cs))
-                 + max(abs(y0), abs(y0 + (ny + 1) * cs)) + float(np.max(he)))
-        return cls(x0=x0 - cs, y0=y0 - cs, cell=cs, nx=nx, ny=ny, groups=groups, counts=counts, cell_box=cell_box,
-                   starts=starts, pair_box=pair_box, group_offset=group_offset, c=c, r=r, he=he, table=table,
-                   coord=coord)
+        cell_box, multi_start, multi_box = _kernels.grid_cells(ix0, ix1, iy0, iy1, np.asarray(box_g, dtype=np.int64),
+                                                               ny, ncell, groups)
+        box = np.concatenate([c, r.transpose(0, 2, 1).reshape(-1, 9), he, np.zeros((c.shape[0], 1))], axis=1)
+        return cls(x0=x0 - cs, y0=y0 - cs, cell=cs, nx=nx, ny=ny, groups=groups,
+                   group_offset=(np.minimum(np.arange(256), groups) * ncell).astype(np.int64), cell_box=cell_box,
+                   multi_start=multi_start, multi_box=multi_box, box=box, margin=margin)
 
-    def keys(self, pts: NDArrayFloat, grp: NDArrayInt) -> npt.NDArray[np.intp]:
-        """``(n,)`` cell key of each point (float32 math for float32 points; NaN and inf go to the border)."""
-        if grp.dtype == np.uint8:
-            key = self.group_offset[grp]
-        else:
-            g = np.where((grp < 0) | (grp > self.groups), self.groups, grp)
-            key = g.astype(np.intp) * ((self.nx + 2) * (self.ny + 2))
-        key += _cell_index(pts[:, 0], self.x0, self.cell, self.nx + 1) * (self.ny + 2)
-        key += _cell_index(pts[:, 1], self.y0, self.cell, self.ny + 1)
-        return key
-
-    def members(self, pts: NDArrayFloat, grp: NDArrayInt, margin: float
-                ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], NDArrayFloat]:
-        """Points ``(n, 3)`` of groups ``grp`` ``(n,)`` -> indices of the member points ``(P,)``, their
-        box ``(P,)`` (row of :attr:`c`), their coordinates ``(P, 3)``."""
-        key = self.keys(pts, grp)
-        cell_box = self.cell_box[key]
-        one = np.flatnonzero(cell_box >= 0)
-        pt1, b1, p1 = self._single(pts, one, cell_box[one])
-        idx = np.flatnonzero(cell_box < -1)
-        if idx.size == 0:
-            return pt1, b1, p1
-        key = key[idx]
-        pt2, b2, p2 = self._several(pts, idx, key, self.counts[key], margin)
-        return np.concatenate([pt1, pt2]), np.concatenate([b1, b2]), np.concatenate([p1, p2])
-
-    def _inside(self, p: NDArrayFloat, b: npt.NDArray[np.intp]) -> NDArrayBool:
-        """``(P,)`` whether points ``p`` ``(P, 3)`` lie in enlarged boxes ``b`` ``(P,)``: the exact test in
-        the box frame, ``l = R^T (p - c)``, ``slack_a = h_a + margin - |l_a| >= 0`` on every axis; in
-        float32, and in float64 where float32 cannot decide (NaN/inf: every pair is rechecked)."""
-        slack32 = _min_slack_f32(p, np.take(self.table, b, axis=0))
-        bound = F32_SCREEN_ULPS * float(np.finfo(np.float32).eps) * (
-            self.coord + float(np.fmax.reduce(np.abs(p[:, 2]), initial=0.0)))
-        inside = slack32 > bound
-        unsure = np.flatnonzero(np.abs(slack32) <= bound)
-        if unsure.size:
-            inside[unsure] = _min_slack_f64(p[unsure], b[unsure], self.c, self.r, self.he) >= 0
-        return inside
-
-    def _single(self, pts: NDArrayFloat, pt: npt.NDArray[np.intp], b: npt.NDArray[np.intp]
-                ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], NDArrayFloat]:
-        """Members among points ``pt`` with one candidate box each, ``b``."""
-        p = np.take(pts, pt, axis=0)
-        sel = np.flatnonzero(self._inside(p, b))
-        return pt[sel], b[sel], np.take(p, sel, axis=0)
-
-    def _several(self, pts: NDArrayFloat, idx: npt.NDArray[np.intp], key: npt.NDArray[np.intp],
-                 cnt: npt.NDArray[np.int32], margin: float
-                 ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], NDArrayFloat]:
-        """Members among points ``idx`` whose cells ``key`` list ``cnt >= 2`` candidate boxes: a point inside
-        several enlarged boxes goes to the first (lowest m) of maximal float64 depth (up to the tie tolerance)."""
-        total = int(cnt.sum())
-        pt = np.repeat(idx, cnt)                     # pairs sorted by point, then by box
-        b = self.pair_box[np.repeat(self.starts[key] - (np.cumsum(cnt) - cnt), cnt) + np.arange(total)]
-        p = np.take(pts, pt, axis=0)
-        sel = np.flatnonzero(self._inside(p, b))
-        pt, b, p = pt[sel], b[sel], np.take(p, sel, axis=0)
-        dup = pt[1:] == pt[:-1]
-        if not dup.any():
-            return pt, b, p
-        # Points inside several enlarged boxes: their pairs (``mp``) by float64 depth.
-        one = np.r_[~dup, True] & np.r_[True, ~dup]
-        mp = np.flatnonzero(~one)
-        mpt = pt[mp]
-        depth = _min_slack_f64(p[mp], b[mp], self.c, self.r, self.he) - margin   # against the un-enlarged box
-        starts_p = np.flatnonzero(np.r_[True, mpt[1:] != mpt[:-1]])
-        best = np.maximum.reduceat(depth, starts_p)
-        cand = np.flatnonzero(depth >= np.repeat(best, np.diff(np.r_[starts_p, mpt.size])) - TIE_TOLERANCE_M)
-        keep = np.r_[np.flatnonzero(one), mp[cand[np.r_[True, mpt[cand][1:] != mpt[cand][:-1]]]]]  # first best pair
-        return pt[keep], b[keep], np.take(p, keep, axis=0)
-
-
-def _member_blocks(points: NDArrayFloat, group: NDArrayInt, centers: NDArrayFloat, rotations: NDArrayFloat,
-                   half_extents: NDArrayFloat, valid: NDArrayBool, margin: float
-                   ) -> Iterator[tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], NDArrayFloat]]:
-    """The membership of :func:`assign_points_to_boxes`, block by block of :data:`BLOCK_POINTS` points.
-
-    Yields, per block: the member points' indices ``(P,)``, their box's flat index
-    ``m * G + g`` ``(P,)`` and their coordinates ``(P, 3)`` as given.
-    """
-    pts = np.asarray(points)
-    if pts.dtype != np.float32 and pts.dtype != np.float64:
-        pts = pts.astype(np.float64)
-    pts = pts[:, :3]
-    grp = np.asarray(group)
-    g_count = np.asarray(valid).shape[1]
-    flat = np.flatnonzero(valid)                 # m-major: ties resolve to the lower m
-    if pts.shape[0] == 0 or flat.size == 0:
-        return
-    grid = _BoxGrid.build(np.asarray(centers, dtype=np.float64).reshape(-1, 3)[flat],
-                          np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)[flat],
-                          np.asarray(half_extents, dtype=np.float64).reshape(-1, 3)[flat] + margin,
-                          flat % g_count, g_count)
-    for s in range(0, pts.shape[0], BLOCK_POINTS):
-        pt, b, p = grid.members(pts[s:s + BLOCK_POINTS], grp[s:s + BLOCK_POINTS], margin)
-        pt += s
-        yield pt, flat[b], p
-
-
-def _cell_index(x: NDArrayFloat, origin: float, cell: float, last: int) -> npt.NDArray[np.intp]:
-    """``(N,)`` intp ``floor((x - origin) / cell)`` clipped to ``[0, last]``; NaN and inf go to ``last`` / 0."""
-    f = x - origin
-    if cell != 1.0:
-        f /= cell
-    np.fmin(f, last, out=f)
-    np.fmax(f, 0, out=f)
-    return f.astype(np.intp)
-
-
-def _min_slack_f32(p: NDArrayFloat, t: NDArrayF32) -> NDArrayF32:
-    """``(P,)`` float32 ``min_a (he_a - |(R^T (p - c))_a|)``: points ``p`` ``(P, 3)``, boxes ``t`` ``(P, 15)``
-    (``c, R`` row-major, ``he``, as :attr:`_BoxGrid.table`)."""
-    p32 = p.astype(np.float32, copy=False)
-    d0, d1, d2 = p32[:, 0] - t[:, 0], p32[:, 1] - t[:, 1], p32[:, 2] - t[:, 2]
-    out = None
-    for a in range(3):                       # l_a = sum_i R[i, a] d_i
-        la = d0 * t[:, 3 + a]
-        la += d1 * t[:, 6 + a]
-        la += d2 * t[:, 9 + a]
-        np.abs(la, out=la)
-        np.subtract(t[:, 12 + a], la, out=la)
-        out = la if out is None else np.minimum(out, la, out=out)
-    return out
-
-
-def _min_slack_f64(p: NDArrayFloat, b: NDArrayInt, c: NDArrayF64, r: NDArrayF64, he: NDArrayF64) -> NDArrayF64:
-    """float64 :func:`_min_slack_f32`: ``(P,)`` ``min_a (he_a - |(R^T (p - c))_a|)``."""
-    d = np.asarray(p, dtype=np.float64) - c[b]
-    slack = he[b] - np.abs(np.einsum("pij,pi->pj", r[b], d))
-    return np.minimum(np.minimum(slack[:, 0], slack[:, 1]), slack[:, 2])
+    def kernel_args(self) -> tuple[object, ...]:
+        """The grid arguments of :func:`~nusc_flowgt.gt._kernels.member_boxes` (``grid`` .. ``tie``)."""
+        return (np.array([self.x0, self.y0, self.cell, self.nx + 1, self.ny + 1], dtype=np.float64), self.ny,
+                self.group_offset, self.cell_box, self.multi_start, self.multi_box, self.box, self.margin,
+                TIE_TOLERANCE_M)
 
 
 def rectification_transforms(W_T_O: NDArrayFloat, valid: NDArrayBool) -> NDArrayF64:
@@ -453,32 +359,40 @@ def point_flows(points: NDArrayFloat, sweep_index: NDArrayInt, instance: NDArray
 
     Evaluated as ``o = (R - I) (p - q) + (R q + t - q)`` (the same offset for any point ``q``; see
     :func:`_flow_table`) with ``q`` the mean of the points of ``(m, k)``, so that float32 arithmetic
-    keeps the error to about 1e-6 m.
+    keeps the error to about 1e-6 m: ``p - q`` rounded once to float32, then float32 products and
+    sums in a fixed order, in one compiled pass (:func:`~nusc_flowgt.gt._kernels.flows_into`).
 
     Args:
-        points: ``(N, 3)`` in W. sweep_index: ``(N,)`` sweep k of each point. instance: ``(N,)``,
-            -1 background. motions: ``(M, K, 4, 4)`` rectification transforms in W.
-        motion_valid: ``(M, K)`` bool.
+        points: ``(N, 3)`` (or ``(N, >=3)``) in W. sweep_index: ``(N,)`` sweep k of each point.
+        instance: ``(N,)``, -1 background, else ``< M``. motions: ``(M, K, 4, 4)`` rectification
+            transforms in W. motion_valid: ``(M, K)`` bool.
 
     Returns:
         flow ``(N, 3)`` float32 in W (0 for background and for points with invalid motion) and
         flow_valid ``(N,)`` bool (True for background, ``motion_valid[m, k]`` for member points).
     """
-    pts = np.asarray(points)
-    inst = np.asarray(instance)
+    pts = _kernel_points(points)
+    inst = np.asarray(instance).reshape(-1)
+    sweep = np.asarray(sweep_index).reshape(-1)
     n = pts.shape[0]
-    flow = np.zeros((n, 3), dtype=np.float32)
-    valid = np.ones(n, dtype=bool)
+    if inst.shape != (n,) or sweep.shape != (n,):
+        raise ValueError(f"instance and sweep_index must be ({n},), got {inst.shape} and {sweep.shape}")
     mot = np.asarray(motions)
+    m, k = mot.shape[:2]
     fg = np.flatnonzero(inst >= 0)
-    mk = np.take(inst, fg).astype(np.intp) * mot.shape[1] + np.take(np.asarray(sweep_index), fg)
+    fg_inst, fg_sweep = np.take(inst, fg), np.take(sweep, fg)
+    if fg.size and (int(fg_inst.max()) >= m or int(fg_sweep.min()) < 0 or int(fg_sweep.max()) >= k):
+        raise ValueError(f"member points need instance < {m} and 0 <= sweep_index < {k}")
+    mk = fg_inst.astype(np.intp) * k + fg_sweep
     xyz = np.take(pts, fg, axis=0)[:, :3].astype(np.float64)
-    cells = mot.shape[0] * mot.shape[1]
-    count = np.maximum(np.bincount(mk, minlength=cells), 1)
-    ref = np.stack([np.bincount(mk, weights=xyz[:, a], minlength=cells) / count for a in range(3)], axis=1)
+    count = np.maximum(np.bincount(mk, minlength=m * k), 1)
+    ref = np.stack([np.bincount(mk, weights=xyz[:, a], minlength=m * k) / count for a in range(3)], axis=1)
     table, mv = _flow_table(mot, motion_valid, ref)
-    for s in range(0, fg.size, BLOCK_POINTS):
-        _flows_into(flow, valid, fg[s:s + BLOCK_POINTS], mk[s:s + BLOCK_POINTS], xyz[s:s + BLOCK_POINTS], table, mv)
+    mk_all = np.full(n, -1, dtype=np.int32)
+    mk_all[fg] = mk
+    flow = np.empty((n, 3), dtype=np.float32)                              # every entry written
+    valid = np.empty(n, dtype=bool)
+    _kernels.flows_into(pts, mk_all, table, mv, flow, valid)
     return flow, valid
 
 
@@ -511,36 +425,6 @@ def _flow_table(motions: NDArrayFloat, motion_valid: NDArrayBool, ref: NDArrayFl
     coef[~mv] = 0.0
     table = np.concatenate([coef, q, coef.any(axis=1, keepdims=True)], axis=1)
     return table.astype(np.float32), mv
-
-
-def _moving(table: NDArrayF32) -> npt.NDArray[np.bool_]:
-    """``(M * K,)`` whether a :func:`_flow_table` row gives a nonzero flow (column 15)."""
-    return table[:, 15] != 0
-
-
-def _flows_into(flow: NDArrayF32, valid: NDArrayBool, point: npt.NDArray[np.intp], mk: npt.NDArray[np.intp],
-                xyz: NDArrayFloat, table: NDArrayF32, motion_valid: NDArrayBool) -> None:
-    """Write the flow ``(R - I) (p - q) + (R q + t - q)`` (float32 math, rows of :func:`_flow_table`) and
-    its validity for member points ``point`` ``(P,)`` with flat motion index ``mk`` ``(P,)`` and
-    coordinates ``xyz`` ``(P, 3)``."""
-    valid[point] = motion_valid[mk]
-    moving = np.flatnonzero(np.take(_moving(table), mk))       # static boxes (all-zero rows) keep flow 0
-    if moving.size == 0:
-        return
-    if moving.size < point.size:
-        point, mk, xyz = point[moving], mk[moving], np.take(xyz, moving, axis=0)
-    t = np.take(table, mk, axis=0)                                        # (P, 16)
-    p = np.asarray(xyz)[:, :3]
-    if p.dtype == np.float32:                 # p - q is exact for float32 p near the float32 q
-        d0, d1, d2 = p[:, 0] - t[:, 12], p[:, 1] - t[:, 13], p[:, 2] - t[:, 14]
-    else:                                     # float64 p: the difference first, then float32
-        d0, d1, d2 = ((p[:, a] - t[:, 12 + a]).astype(np.float32) for a in range(3))
-    for i in range(3):                                                    # o_i = (R - I)_i. d + delta_i
-        oi = t[:, 3 * i] * d0
-        oi += t[:, 3 * i + 1] * d1
-        oi += t[:, 3 * i + 2] * d2
-        oi += t[:, 9 + i]
-        flow[:, i][point] = oi
 
 
 def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_times_us: NDArrayInt,
@@ -612,21 +496,29 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
     displacement = center_displacement(boxes_sweep[..., :3], has_box)
     dynamic = displacement > config.dynamic_threshold
 
-    # Membership (assign_points_to_boxes), segments and flows (point_flows), block by block.
-    instance = np.full(n, -1, dtype=np.int32)
-    segment = np.zeros(n, dtype=np.uint8)
-    flow = np.zeros((n, 3), dtype=np.float32)
-    flow_valid = np.ones(n, dtype=bool)
-    instance_of = np.repeat(np.arange(m, dtype=np.int32), k_all)            # by flat (m, k) index
-    segment_of = np.repeat(np.where(dynamic, Segment.DYNAMIC_FG, Segment.STATIC_FG).astype(np.uint8), k_all)
-    table, mv = _flow_table(motions, motion_valid, W_T_O[..., :3, 3])     # q = the box centers
+    # Membership (assign_points_to_boxes) by flat (m, k) index, then each point's instance, segment and
+    # flow (point_flows, with q = the box centers), in one compiled pass (_kernels.member_labels).
+    kpts = _kernel_points(pts)
+    grp = _kernel_groups(sweep, k_all)
+    grid, box_id = _box_grid(W_T_O[..., :3, 3], W_T_O[..., :3, :3], half, has_box, config.box_margin,
+                             np.arange(m * k_all, dtype=np.int32).reshape(m, k_all))
     box_points = np.zeros(m * k_all, dtype=np.int64)
-    for pt, mk, xyz in _member_blocks(pts[:, :3], sweep, W_T_O[..., :3, 3], W_T_O[..., :3, :3], half, has_box,
-                                      config.box_margin):
-        instance[pt] = instance_of[mk]
-        segment[pt] = segment_of[mk]
-        _flows_into(flow, flow_valid, pt, mk, xyz, table, mv)
-        box_points += np.bincount(mk, minlength=box_points.size)
+    if grid is None or n == 0:                                              # every point is background
+        instance = np.full(n, -1, dtype=np.int32)
+        segment = np.zeros(n, dtype=np.uint8)
+        flow = np.zeros((n, 3), dtype=np.float32)
+        flow_valid = np.ones(n, dtype=bool)
+    else:
+        instance = np.empty(n, dtype=np.int32)                            # every entry written by the kernel
+        segment = np.empty(n, dtype=np.uint8)
+        flow = np.empty((n, 3), dtype=np.float32)
+        flow_valid = np.empty(n, dtype=bool)
+        instance_of = np.repeat(np.arange(m, dtype=np.int32), k_all)        # by flat (m, k) index
+        segment_of = np.repeat(np.where(dynamic, Segment.DYNAMIC_FG, Segment.STATIC_FG).astype(np.uint8), k_all)
+        table, mv = _flow_table(motions, motion_valid, W_T_O[..., :3, 3])
+        _kernels.member_labels(kpts, grp, *grid.kernel_args(), box_id, instance_of,
+                               segment_of, table, mv, instance, segment, flow, flow_valid, box_points,
+                               np.empty(n, dtype=np.int32))
 
     return SampleGT(
         instance=instance, segment=segment, flow=flow, flow_valid=flow_valid,

@@ -1,0 +1,269 @@
+"""Compiled (numba) per-point passes of :mod:`nusc_flowgt.gt.labels`: membership, labels and flows.
+
+Plain loops over the points, no temporaries per point. The arithmetic is plain IEEE float64 /
+float32 in a fixed order (no ``fastmath``, so no reassociation and no fused multiply-add; no
+``parallel``): the results are the same on every machine and equal, operation by operation, to the
+formulas in the docstrings.
+
+The callers fix the dtypes, so few signatures are compiled: points ``(N, D >= 3)`` C-contiguous
+float32 or float64 (one signature each), everything else one dtype as documented. Compiled code is
+cached in ``__pycache__`` (``cache=True``): a new process loads it instead of compiling it.
+
+The definitions (membership rule, flow formula) live in :mod:`nusc_flowgt.gt.labels`; this module
+holds only their loops.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+import numpy.typing as npt
+
+NDArrayI32 = npt.NDArray[np.int32]
+
+
+@numba.njit(cache=True, nogil=True)
+def grid_cells(ix0: npt.NDArray[np.int64], ix1: npt.NDArray[np.int64], iy0: npt.NDArray[np.int64],
+               iy1: npt.NDArray[np.int64], box_g: npt.NDArray[np.int64], ny: int, cells: int, groups: int
+               ) -> tuple[NDArrayI32, NDArrayI32, NDArrayI32]:
+    """The cell tables of :func:`member_boxes` from the cell rectangles of ``B`` boxes.
+
+    Box ``b`` of group ``box_g[b]`` covers cells ``ix0[b] .. ix1[b]`` x ``iy0[b] .. iy1[b]`` (keys
+    ``box_g[b] * cells + ix * (ny + 2) + iy``). Returns ``cell_box`` ``((groups + 1) * cells,)``
+    (-1 no box, ``b`` the one box, ``-2 - j`` several), ``multi_start`` ``(J + 1,)`` and
+    ``multi_box`` ``(pairs,)`` (the boxes of the ``j``-th cell with several, ascending), all int32;
+    ``j`` counts those cells in key order.
+    """
+    nyb = ny + 2
+    count = np.zeros((groups + 1) * cells, dtype=np.int32)
+    for b in range(ix0.shape[0]):
+        base = box_g[b] * cells
+        for ix in range(ix0[b], ix1[b] + 1):
+            for iy in range(iy0[b], iy1[b] + 1):
+                count[base + ix * nyb + iy] += 1
+    several = 0
+    for key in range(count.shape[0]):
+        if count[key] > 1:
+            several += 1
+    cell_box = np.full(count.shape[0], -1, dtype=np.int32)
+    multi_start = np.zeros(several + 1, dtype=np.int32)
+    j = 0
+    for key in range(count.shape[0]):
+        if count[key] > 1:
+            cell_box[key] = -2 - j
+            multi_start[j + 1] = multi_start[j] + count[key]
+            j += 1
+    fill = multi_start[:-1].copy()
+    multi_box = np.empty(multi_start[several], dtype=np.int32)
+    for b in range(ix0.shape[0]):            # ascending b: each cell's boxes in ascending order
+        base = box_g[b] * cells
+        for ix in range(ix0[b], ix1[b] + 1):
+            for iy in range(iy0[b], iy1[b] + 1):
+                key = base + ix * nyb + iy
+                if count[key] == 1:
+                    cell_box[key] = b
+                else:
+                    j = -2 - cell_box[key]
+                    multi_box[fill[j]] = b
+                    fill[j] += 1
+    return cell_box, multi_start, multi_box
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def member_boxes(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64],
+                 ny: int, group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32, multi_start: NDArrayI32,
+                 multi_box: NDArrayI32, box: npt.NDArray[np.float64], margin: float, tie: float,
+                 box_id: NDArrayI32, out: NDArrayI32) -> None:
+    """Membership of each point in the boxes of a BEV grid (``_BoxGrid`` of :mod:`~nusc_flowgt.gt.labels`).
+
+    Per point ``i``, pass 1 (:func:`_cell_entries`) finds its cell, pass 2 (:func:`_box_of`) tests the
+    cell's candidate boxes:
+
+    * cell ``ix = floor(max(min((x - x0) / cell, nx + 1), 0))`` in float64 (the division is
+      skipped when ``cell == 1``; NaN -> ``nx + 1``), same for ``y``; key
+      ``group_offset[grp[i]] + ix * (ny + 2) + iy``;
+    * ``v = cell_box[key]``: -1 no candidate; ``b >= 0`` the one candidate box; ``-2 - j`` the
+      candidates ``multi_box[multi_start[j] : multi_start[j + 1]]`` (ascending box);
+    * a candidate ``b`` holds the point when ``s = min_a (he_a - |l_a|) >= 0`` in float64 with
+      ``d = p - c``, ``l_a = (R_0a d_0 + R_1a d_1) + R_2a d_2`` (NaN / inf coordinates hold in no box);
+    * several holding candidates: depth ``s - margin`` (against the un-enlarged box); the first
+      candidate whose depth is ``>= max depth - tie`` wins.
+
+    Args:
+        pts: ``(N, D >= 3)`` float32 or float64, C-contiguous (columns 0..2 are x, y, z).
+        grp: ``(N,)`` uint8 group of each point.
+        grid: ``(5,)`` float64 ``x0, y0, cell`` (m), ``nx + 1, ny + 1``.
+        ny: cells ``0 .. nx + 1`` x ``0 .. ny + 1`` per group.
+        group_offset: ``(256,)`` int64 first key of each group value (an empty group past the last).
+        cell_box: ``(keys,)`` int32 as above. multi_start: ``(J + 1,)`` int32. multi_box: ``(pairs,)`` int32.
+        box: ``(B, 16)`` float64 rows ``c (3), R^T row-major (9: R_0a, R_1a, R_2a for a = 0, 1, 2),
+            he (3, half extents with the margin added), unused (1)``.
+        margin: m, the margin inside ``he``. tie: m, the tie tolerance of depths.
+        box_id: ``(B,)`` int32 what to write for box ``b``.
+        out: ``(N,)`` int32, written: ``box_id[b]`` of the point's box, -1 for none.
+    """
+    _cell_entries(pts, grp, grid, ny, group_offset, cell_box, out)
+    for i in range(pts.shape[0]):
+        b = _box_of(pts, i, out[i], multi_start, multi_box, box, margin, tie)
+        out[i] = box_id[b] if b >= 0 else -1
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def member_labels(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64],
+                  ny: int, group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32, multi_start: NDArrayI32,
+                  multi_box: NDArrayI32, box: npt.NDArray[np.float64], margin: float, tie: float,
+                  box_id: NDArrayI32, instance_of: NDArrayI32, segment_of: npt.NDArray[np.uint8],
+                  table: npt.NDArray[np.float32], motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32,
+                  segment: npt.NDArray[np.uint8], flow: npt.NDArray[np.float32], flow_valid: npt.NDArray[np.bool_],
+                  box_points: npt.NDArray[np.int64], scratch: NDArrayI32) -> None:
+    """:func:`member_boxes`, then the labels of every point from its box (:func:`_label_into`).
+
+    Args:
+        pts .. box_id: as :func:`member_boxes`; ``box_id[b]`` is the flat ``m * K + k`` of box ``b``.
+        instance_of: ``(MK,)`` int32. segment_of: ``(MK,)`` uint8. table: ``(MK, 16)`` float32 flow
+            table. motion_valid: ``(MK,)`` bool.
+        instance: ``(N,)`` int32, segment: ``(N,)`` uint8, flow: ``(N, 3)`` float32, flow_valid:
+            ``(N,)`` bool, written. box_points: ``(MK,)`` int64, incremented.
+        scratch: ``(N,)`` int32, overwritten (the cell entries).
+    """
+    _cell_entries(pts, grp, grid, ny, group_offset, cell_box, scratch)
+    for i in range(pts.shape[0]):
+        b = _box_of(pts, i, scratch[i], multi_start, multi_box, box, margin, tie)
+        _label_into(pts, i, box_id[b] if b >= 0 else -1, instance_of, segment_of, table, motion_valid, instance,
+                    segment, flow, flow_valid, box_points)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _cell_entries(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64],
+                  ny: int, group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32, out: NDArrayI32) -> None:
+    """Pass 1 of :func:`member_boxes`: ``out[i] = cell_box[key of point i]``."""
+    nyb = ny + 2
+    x0 = grid[0]
+    y0 = grid[1]
+    cell = grid[2]
+    unit = cell == 1
+    lastx = grid[3]
+    lasty = grid[4]
+    for i in range(pts.shape[0]):
+        fx = np.float64(pts[i, 0]) - x0
+        fy = np.float64(pts[i, 1]) - y0
+        if not unit:
+            fx /= cell
+            fy /= cell
+        fx = fx if fx <= lastx else lastx    # noqa: FURB136 - not min(): NaN -> last
+        fx = fx if fx >= 0.0 else 0.0        # noqa: FURB136
+        fy = fy if fy <= lasty else lasty    # noqa: FURB136
+        fy = fy if fy >= 0.0 else 0.0        # noqa: FURB136
+        out[i] = cell_box[group_offset[grp[i]] + int(fx) * nyb + int(fy)]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _box_of(pts: npt.NDArray[np.floating], i: int, v: int, multi_start: NDArrayI32, multi_box: NDArrayI32,
+            box: npt.NDArray[np.float64], margin: float, tie: float) -> int:
+    """Pass 2 of :func:`member_boxes` for point ``i`` with cell entry ``v``: its box row, -1 for none."""
+    if v == -1:
+        return -1
+    px = np.float64(pts[i, 0])
+    py = np.float64(pts[i, 1])
+    pz = np.float64(pts[i, 2])
+    if v >= 0:
+        ok, _ = _slack(box, v, px, py, pz)
+        return v if ok else -1
+    st = multi_start[-2 - v]
+    en = multi_start[-1 - v]
+    best = -np.inf
+    for j in range(st, en):
+        ok, s = _slack(box, multi_box[j], px, py, pz)
+        if ok and s - margin > best:
+            best = s - margin
+    if best > -np.inf:
+        for j in range(st, en):
+            ok, s = _slack(box, multi_box[j], px, py, pz)
+            if ok and s - margin >= best - tie:
+                return multi_box[j]
+    return -1
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _slack(box: npt.NDArray[np.float64], b: int, px: float, py: float, pz: float) -> tuple[bool, float]:
+    """Whether float64 point ``p`` is in box row ``b`` of :func:`member_boxes` (every ``he_a - |l_a| >= 0``;
+    False for NaN) and ``min_a (he_a - |l_a|)``."""
+    d0 = px - box[b, 0]
+    d1 = py - box[b, 1]
+    d2 = pz - box[b, 2]
+    s0 = box[b, 12] - abs((box[b, 3] * d0 + box[b, 4] * d1) + box[b, 5] * d2)
+    s1 = box[b, 13] - abs((box[b, 6] * d0 + box[b, 7] * d1) + box[b, 8] * d2)
+    s2 = box[b, 14] - abs((box[b, 9] * d0 + box[b, 10] * d1) + box[b, 11] * d2)
+    return (s0 >= 0) & (s1 >= 0) & (s2 >= 0), min(s0, s1, s2)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _flow_into(pts: npt.NDArray[np.floating], i: int, table: npt.NDArray[np.float32], mk: int,
+               flow: npt.NDArray[np.float32]) -> None:
+    """``flow[i] = (R - I) (p - q) + (R q + t - q)`` in float32 from row ``mk`` of the flow table
+    (``R - I`` row-major, ``R q + t - q``, ``q``, moving flag); exactly 0 where the flag is 0.
+
+    ``d_a = float32(p_a - q_a)`` (float32 math for float32 points, rounded once for float64 ones),
+    then ``o_a = ((T_a0 d_0 + T_a1 d_1) + T_a2 d_2) + delta_a``, every step rounded to float32.
+    """
+    if table[mk, 15] == 0:
+        flow[i, 0] = 0
+        flow[i, 1] = 0
+        flow[i, 2] = 0
+        return
+    d0 = np.float32(pts[i, 0] - table[mk, 12])
+    d1 = np.float32(pts[i, 1] - table[mk, 13])
+    d2 = np.float32(pts[i, 2] - table[mk, 14])
+    for a in range(3):
+        o = table[mk, 3 * a] * d0
+        o += table[mk, 3 * a + 1] * d1
+        o += table[mk, 3 * a + 2] * d2
+        o += table[mk, 9 + a]
+        flow[i, a] = o
+
+
+@numba.njit(cache=True, nogil=True)
+def flows_into(pts: npt.NDArray[np.floating], mk: NDArrayI32, table: npt.NDArray[np.float32],
+               motion_valid: npt.NDArray[np.bool_], flow: npt.NDArray[np.float32],
+               flow_valid: npt.NDArray[np.bool_]) -> None:
+    """Flow and validity of every point: for ``mk[i] >= 0`` (flat ``m * K + k``) ``flow[i]`` by
+    :func:`_flow_into` and ``flow_valid[i] = motion_valid[mk[i]]``; for ``mk[i] < 0`` 0 and True.
+
+    Args:
+        pts: ``(N, D >= 3)`` float32 / float64 C-contiguous. mk: ``(N,)`` int32, -1 none.
+        table: ``(MK, 16)`` float32 flow table. motion_valid: ``(MK,)`` bool.
+        flow: ``(N, 3)`` float32, written. flow_valid: ``(N,)`` bool, written.
+    """
+    for i in range(pts.shape[0]):
+        b = mk[i]
+        if b < 0:
+            flow[i, 0] = 0
+            flow[i, 1] = 0
+            flow[i, 2] = 0
+            flow_valid[i] = True
+            continue
+        flow_valid[i] = motion_valid[b]
+        _flow_into(pts, i, table, b, flow)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _label_into(pts: npt.NDArray[np.floating], i: int, b: int, instance_of: NDArrayI32,
+                segment_of: npt.NDArray[np.uint8], table: npt.NDArray[np.float32],
+                motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32, segment: npt.NDArray[np.uint8],
+                flow: npt.NDArray[np.float32], flow_valid: npt.NDArray[np.bool_],
+                box_points: npt.NDArray[np.int64]) -> None:
+    """Labels of point ``i`` of flat box ``b`` (``m * K + k``): ``instance_of[b]``, ``segment_of[b]``,
+    flow and validity as :func:`flows_into`, ``box_points[b] += 1``; for ``b < 0``: -1, 0
+    (background), flow 0, valid."""
+    if b < 0:
+        instance[i] = -1
+        segment[i] = 0
+        flow[i, 0] = 0
+        flow[i, 1] = 0
+        flow[i, 2] = 0
+        flow_valid[i] = True
+        return
+    instance[i] = instance_of[b]
+    segment[i] = segment_of[b]
+    flow_valid[i] = motion_valid[b]
+    box_points[b] += 1
+    _flow_into(pts, i, table, b, flow)
