@@ -147,11 +147,14 @@ def timed_build(dataroot: Path, out: Path, workers: int) -> tuple[float, float, 
         if ev.stage == "tables" and ev.done == 1:
             marks["tables_done"] = time.perf_counter()
             marks["tables_cpu"] = cpu_seconds()
+        if ev.stage == "build" and ev.done == 1 and "first_sample" not in marks:
+            marks["first_sample"] = time.perf_counter()
 
     drop_cache(input_files(dataroot))
     t0 = time.perf_counter()
     manifest = build_infos(dataroot, VERSION, out, BuildConfig(), workers=workers, progress=progress)
     t1, c1 = time.perf_counter(), cpu_seconds()
+    manifest["_first_sample_s"] = marks.get("first_sample", t1) - marks["tables_done"]  # bench-only field
     return t1 - marks["tables_done"], c1 - marks["tables_cpu"], marks["tables_done"] - t0, manifest
 
 
@@ -208,7 +211,8 @@ def main() -> None:
     t_build, c_build = float(np.median([r[0] for r in runs])), float(np.median([r[1] for r in runs]))
     t_build_tables, manifest = runs[-1][2], runs[-1][3]
     rss_main_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    t_build2, _, _, _ = timed_build(data, work / "build-w2", workers=2)
+    t_build2, _, _, manifest2 = timed_build(data, work / "build-w2", workers=2)
+    first1, first2 = manifest["_first_sample_s"], manifest2["_first_sample_s"]
     rss_child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     n = manifest["counts"]["samples"]
 
@@ -254,7 +258,9 @@ def main() -> None:
     print(f"I/O floor             {per_floor * 1e3:9.1f} {c_floor / n * 1e3:9.1f}")
     print(f"  of which GT math    {'':9s} {c_gt / n * 1e3:9.1f}   (nusc_flowgt.gt.compute_sample_gt)")
     print(f"build-infos, 2 workers: {t_build2 / n * 1e3:.1f} ms/sample wall (speed-up {t_build / t_build2:.2f}x; "
-          f"{os.cpu_count()} cores, shared)")
+          f"{os.cpu_count()} cores, shared; {len(nusc.scene)} scenes)")
+    print(f"  first sample done after {first2:.2f} s with 2 worker processes ({first1:.2f} s in-process): "
+          "worker start-up, paid once per build")
     print(f"speed-up vs reference : {per_ref / per_build:6.1f}x wall, {(c_ref / nr) / (c_build / n):6.1f}x CPU "
           "(target >= 15x)")
     print(f"build / I/O floor     : {per_build / per_floor:6.1f}x wall, {(c_build / n) / (c_floor / n):6.1f}x CPU "

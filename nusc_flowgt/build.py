@@ -36,8 +36,9 @@ from nusc_flowgt.constants import PCD_BIN_POINT_BYTES
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.executor import ExecutorConfig, emit, run_tasks
 from nusc_flowgt.gt import GTConfig, compute_sample_gt
-from nusc_flowgt.io import (ShardCodec, ShardWriter, read_pcd_bin, read_shard_index, remove_path, time_lag_seconds,
-                            write_atomic, write_parquet_atomic)
+from nusc_flowgt.gt._kernels import sweep_to_W
+from nusc_flowgt.io import (ShardCodec, ShardWriter, prefetch, read_pcd_bin, read_shard_index, remove_path,
+                            time_lag_seconds, write_atomic, write_parquet_atomic)
 from nusc_flowgt.plan import SamplePlan, ScenePlan, make_plans, version_splits
 from nusc_flowgt.schema import (BUILD_FORMAT, MANIFEST_NAME, SCHEMA_VERSION, canonical_json, infos_arrow_schema,
                                 sha256_file)
@@ -224,41 +225,6 @@ class SampleArrays:
     num_dropped_points: int
 
 
-#: Points per row of the view that adds a sweep's translation in :func:`_sweep_to_W`.
-_TILE_ROWS = 1024
-
-
-def _sweep_to_W(W_T_sweep: np.ndarray, raw: np.ndarray, out: np.ndarray, finite: bool) -> None:
-    """Write ``(n, 3)`` float32 ``W_R_sweep @ p + W_t_sweep`` of the ``(n, 5)`` float32 sweep rows into ``out``.
-
-    float32 math, one matmul per sweep and no float64 copy of the cloud: within a few float32 units
-    in the last place (about 1e-5 m at 80 m) of the float64 result. With every column ``finite``,
-    the matmul runs on the contiguous ``(n, 5)`` rows (zero weights for intensity and ring), which
-    BLAS takes without a copy; otherwise on the ``x, y, z`` columns. The identity (the keyframe
-    sweep) is a copy.
-    """
-    if not out.flags.c_contiguous:
-        raise ValueError("_sweep_to_W writes into a C-contiguous (n, 3) array")
-    t = np.asarray(W_T_sweep, dtype=np.float64)
-    if np.array_equal(t, np.eye(4)):
-        out[...] = raw[:, :3]
-        return
-    w = np.zeros((raw.shape[1], 3), dtype=np.float32)
-    w[:3] = t[:3, :3].T
-    if finite:
-        np.matmul(raw, w, out=out)
-    else:
-        np.matmul(raw[:, :3], w[:3], out=out)
-    # + translation, _TILE_ROWS points per row of the view (numpy's (n, 3) + (3,) broadcast is slow).
-    flat = out.reshape(-1)
-    whole = flat.size - flat.size % (3 * _TILE_ROWS)
-    t32 = t[:3, 3].astype(np.float32)
-    head = flat[:whole].reshape(-1, 3 * _TILE_ROWS)
-    head += np.tile(t32, _TILE_ROWS)
-    tail = flat[whole:].reshape(-1, 3)
-    tail += t32
-
-
 def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, config: BuildConfig) -> SampleArrays:
     """Load a sample's window, drop non-finite points, move every sweep to W and compute its GT.
 
@@ -266,31 +232,21 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
     float32 coordinates that are stored, so flows and memberships refer to exactly those points.
     """
     W_T_sweep = plan.W_T_sweep(sample)
-    raws = []
-    finite = []
-    dropped = 0
-    for rel in plan.window_files(sample):
-        raw = read_pcd_bin(dataroot / rel)
-        # One sum tells whether the file holds a NaN/inf (or a sum overflowing float32): then, rarely,
-        # drop the points with a NaN/inf in x, y, z or intensity (the ring column is unused).
-        with np.errstate(invalid="ignore", over="ignore"):
-            finite.append(bool(np.isfinite(raw.sum())))
-        if not finite[-1]:
-            keep = np.isfinite(raw[:, :4]).all(axis=1)
-            dropped += int((~keep).sum())
-            raw = raw[keep]
-        raws.append(raw)
-    counts = [r.shape[0] for r in raws]
-    n = int(sum(counts))
-    xyz = np.empty((n, 3), np.float32)
-    intensity = np.empty(n, np.float32)
+    raws = [read_pcd_bin(dataroot / rel) for rel in plan.window_files(sample)]
+    total = int(sum(r.shape[0] for r in raws))
+    xyz = np.empty((total, 3), np.float32)
+    intensity = np.empty(total, np.float32)
+    counts = []
     start = 0
-    for k, raw in enumerate(raws):
-        end = start + raw.shape[0]
-        _sweep_to_W(W_T_sweep[k], raw, xyz[start:end], finite[k])
-        intensity[start:end] = raw[:, 3]
-        start = end
+    for raw, t in zip(raws, W_T_sweep):
+        kept = sweep_to_W(raw, t[:3, :3].astype(np.float32), t[:3, 3].astype(np.float32),
+                          bool(np.array_equal(t, np.eye(4))), xyz[start:], intensity[start:])
+        counts.append(kept)
+        start += kept
     del raws
+    dropped = total - start
+    if dropped:  # rows with a NaN / inf x, y, z or intensity were dropped (the ring column is unused)
+        xyz, intensity = xyz[:start], intensity[:start]
     sweep_index = np.repeat(np.arange(len(counts), dtype=np.uint8), counts)
     inst = sample.instances
     if inst.size > MAX_INSTANCES_PER_SAMPLE:
@@ -354,9 +310,10 @@ def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -
 
     threads = blosc.set_nthreads(1)  # one core per worker (the chunk bytes do not depend on it)
     try:
-        for sample in plan.samples:
-            if sample.token in skip:
-                continue
+        todo = [s for s in plan.samples if s.token not in skip]
+        for i, sample in enumerate(todo):
+            if i + 1 < len(todo):  # the disk reads the next window while this one is computed
+                prefetch([dataroot / rel for rel in plan.window_files(todo[i + 1])])
             arrs = compute_sample_arrays(dataroot, plan, sample, config)
             writer.add_sample(sample.token, arrs.points, arrs.instances, arrs.sweep_num_points,
                               arrs.sweep_time_lag, arrs.num_dropped_points)

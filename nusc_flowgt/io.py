@@ -38,6 +38,24 @@ def read_pcd_bin(path: Path | str) -> NDArrayF32:
     return np.fromfile(path, dtype=np.float32).reshape(-1, PCD_BIN_FIELDS)
 
 
+def prefetch(paths: list[Path]) -> None:
+    """Ask the OS to start reading files into the page cache now (``POSIX_FADV_WILLNEED``), so that
+    reading them later does not wait for the disk; a no-op where unsupported or on any error."""
+    if not hasattr(os, "posix_fadvise"):
+        return
+    for p in paths:
+        try:
+            fd = os.open(p, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+
+
 def time_lag_seconds(t_keyframe_us: int, t_sweeps_us: NDArrayInt) -> NDArrayF32:
     """``(S,)`` float32 ``(t_keyframe - t_sweep) * 1e-6`` seconds, computed in float64 (DESIGN.md section 2)."""
     return ((int(t_keyframe_us) - np.asarray(t_sweeps_us, dtype=np.int64)) * 1e-6).astype(np.float32)
@@ -98,17 +116,24 @@ class ShardCodec:
         return Blosc(cname=self.cname, clevel=self.clevel, shuffle=mode[self.shuffle(dtype, name)], blocksize=0)
 
 
+#: Bytes between two hints to the OS to start writing a shard to disk (:class:`_HashingWriter`).
+_WRITEBACK_BYTES: Final[int] = 8 << 20
+
+
 class _HashingWriter:
-    """A forward-only binary file that hashes what it writes.
+    """A forward-only binary file that hashes what it writes and has the OS write it out behind it.
 
     It has no ``seek``, so :class:`zipfile.ZipFile` never goes back to patch a local header (it
     writes a data descriptor after each entry instead): the sha256 of the bytes written is the
-    sha256 of the file, with no second read.
+    sha256 of the file, with no second read. Every :data:`_WRITEBACK_BYTES` the written range is
+    handed to the OS (``POSIX_FADV_DONTNEED``: start writing it back now and keep it out of the
+    page cache), so the final ``fsync`` waits for the last few MB rather than the whole shard.
     """
 
     def __init__(self, f: Any) -> None:
         self._f = f
         self._pos = 0
+        self._synced = 0
         self.sha256 = hashlib.sha256()
 
     def write(self, data: Any) -> int:
@@ -116,6 +141,13 @@ class _HashingWriter:
         self.sha256.update(data)
         n = memoryview(data).nbytes
         self._pos += n
+        if self._pos - self._synced >= _WRITEBACK_BYTES and hasattr(os, "posix_fadvise"):
+            self._f.flush()
+            try:
+                os.posix_fadvise(self._f.fileno(), self._synced, self._pos - self._synced, os.POSIX_FADV_DONTNEED)
+            except OSError:
+                pass
+            self._synced = self._pos
         return n
 
     def tell(self) -> int:
@@ -613,4 +645,4 @@ class BuildReader:
 
 
 __all__ = ["BuildReader", "ShardWriter", "ShardCodec", "read_pcd_bin", "time_lag_seconds", "open_shard",
-           "read_shard_index", "write_atomic", "write_parquet_atomic", "remove_path", "fsync_dir"]
+           "read_shard_index", "prefetch", "write_atomic", "write_parquet_atomic", "remove_path", "fsync_dir"]

@@ -23,7 +23,7 @@ import zarr
 import zarr.storage
 from pyquaternion import Quaternion
 
-from nusc_flowgt.build import _sweep_to_W
+from nusc_flowgt.gt._kernels import sweep_to_W
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import make_transform, quat_from_yaw, quat_to_rotmat
 from nusc_flowgt.gt import GTConfig, Track, assign_points_to_boxes, compute_sample_gt, point_flows
@@ -290,22 +290,35 @@ def test_a_static_box_has_exactly_zero_flow() -> None:
     assert np.all(gt.flow == 0) and gt.num_points.tolist() == [400]
 
 
-def test_sweep_transform_equals_float64_also_with_a_non_finite_ring_column() -> None:
+def _to_W(raw: np.ndarray, w_t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    xyz = np.full((raw.shape[0], 3), np.nan, np.float32)
+    inten = np.full(raw.shape[0], np.nan, np.float32)
+    kept = sweep_to_W(raw, w_t_s[:3, :3].astype(np.float32), w_t_s[:3, 3].astype(np.float32),
+                      bool(np.array_equal(w_t_s, np.eye(4))), xyz, inten)
+    return xyz[:kept], inten[:kept], kept
+
+
+def test_sweep_transform_equals_float64_drops_non_finite_rows_and_ignores_the_ring_column() -> None:
     rng = np.random.default_rng(8)
     raw = np.concatenate([rng.uniform(-80, 80, (3000, 3)), rng.uniform(0, 255, (3000, 1)),
                           rng.integers(0, 32, (3000, 1))], axis=1).astype(np.float32)
     w_t_s = make_transform(Quaternion(axis=[0.1, 0.2, 1], angle=0.3).rotation_matrix, [4.0, -3.0, 0.2])
     want = raw[:, :3].astype(np.float64) @ w_t_s[:3, :3].T + w_t_s[:3, 3]
-    out = np.empty((3000, 3), np.float32)
-    _sweep_to_W(w_t_s, raw, out, finite=True)
-    np.testing.assert_allclose(out, want, atol=3e-5, rtol=0)
+    xyz, inten, kept = _to_W(raw, w_t_s)
+    assert kept == 3000
+    np.testing.assert_allclose(xyz, want, atol=3e-5, rtol=0)
+    np.testing.assert_array_equal(inten, raw[:, 3])
     bad = raw.copy()
-    bad[::7, 4] = np.nan                                            # the unused ring column
-    out2 = np.empty((3000, 3), np.float32)
-    _sweep_to_W(w_t_s, bad, out2, finite=False)
-    np.testing.assert_array_equal(out2, out)
-    _sweep_to_W(np.eye(4), raw, out, finite=True)
-    np.testing.assert_array_equal(out, raw[:, :3])
+    bad[::7, 4] = np.nan                                            # the unused ring column: kept
+    bad[5, 0], bad[11, 2], bad[12, 3], bad[13, 1] = np.nan, np.inf, -np.inf, np.nan   # dropped
+    xyz2, inten2, kept2 = _to_W(bad, w_t_s)
+    keep = np.ones(3000, bool)
+    keep[[5, 11, 12, 13]] = False
+    assert kept2 == 2996
+    np.testing.assert_array_equal(xyz2, xyz[keep])
+    np.testing.assert_array_equal(inten2, raw[keep, 3])
+    xyz3, _, _ = _to_W(raw, np.eye(4))                              # the keyframe: bit-exact copy
+    assert xyz3.tobytes() == np.ascontiguousarray(raw[:, :3]).tobytes()
 
 
 def _write_shard(path: Path, samples: int, codec: ShardCodec) -> tuple[str, list[dict[str, np.ndarray]]]:

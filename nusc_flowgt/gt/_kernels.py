@@ -1,4 +1,6 @@
-"""Compiled (numba) per-point passes of :mod:`nusc_flowgt.gt.labels`: membership, labels and flows.
+"""Compiled (numba) per-point passes of a build: membership, labels and flows
+(:mod:`nusc_flowgt.gt.labels`), and moving a sweep's points to W (:func:`sweep_to_W`, used by
+:mod:`nusc_flowgt.build`).
 
 Plain loops over the points, no temporaries per point. The arithmetic is plain IEEE float64 /
 float32 in a fixed order (no ``fastmath``, so no reassociation and no fused multiply-add; no
@@ -267,3 +269,48 @@ def _label_into(pts: npt.NDArray[np.floating], i: int, b: int, instance_of: NDAr
     flow_valid[i] = motion_valid[b]
     box_points[b] += 1
     _flow_into(pts, i, table, b, flow)
+
+
+@numba.njit(cache=True, nogil=True)
+def sweep_to_W(raw: npt.NDArray[np.float32], rot: npt.NDArray[np.float32], trans: npt.NDArray[np.float32],
+               identity: bool, xyz: npt.NDArray[np.float32], intensity: npt.NDArray[np.float32]) -> int:
+    """Move one sweep's rows to W, dropping rows with a NaN / inf ``x, y, z`` or intensity.
+
+    For each kept row ``i`` (in file order, written to the next free row ``j``):
+    ``xyz[j, a] = ((rot[a, 0] x + rot[a, 1] y) + rot[a, 2] z) + trans[a]``, every step rounded to
+    float32 (within a few float32 units of the float64 result: about 1e-5 m at 80 m), or ``x, y, z``
+    unchanged when ``identity`` (the keyframe sweep); ``intensity[j]`` = column 3. The ring column
+    (4) is not read.
+
+    Args:
+        raw: ``(n, 5)`` float32 ``.pcd.bin`` rows in the sensor frame, C-contiguous.
+        rot: ``(3, 3)`` float32 ``W_R_sweep``. trans: ``(3,)`` float32 ``W_t_sweep``.
+        identity: whether ``W_T_sweep`` is the identity.
+        xyz: ``(>= n, 3)`` float32, written (rows ``0 .. kept - 1``). intensity: ``(>= n,)`` float32, written.
+
+    Returns:
+        The number of rows kept.
+    """
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    t0, t1, t2 = trans[0], trans[1], trans[2]
+    j = 0
+    for i in range(raw.shape[0]):
+        x = raw[i, 0]
+        y = raw[i, 1]
+        z = raw[i, 2]
+        w = raw[i, 3]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z) and np.isfinite(w)):
+            continue
+        if identity:
+            xyz[j, 0] = x
+            xyz[j, 1] = y
+            xyz[j, 2] = z
+        else:
+            xyz[j, 0] = ((r00 * x + r01 * y) + r02 * z) + t0
+            xyz[j, 1] = ((r10 * x + r11 * y) + r12 * z) + t1
+            xyz[j, 2] = ((r20 * x + r21 * y) + r22 * z) + t2
+        intensity[j] = w
+        j += 1
+    return j
