@@ -12,7 +12,7 @@ Steps (DESIGN.md section 4):
    sample by sample: load the window's sweeps, drop non-finite points, move them to
    W, compute the GT (:func:`nusc_flowgt.gt.compute_sample_gt`), append to the shard. Each shard is
    written under a temporary name and renamed when complete; a journal records finished shards with
-   their sha256 so ``resume`` skips them (after checking the checksum).
+   their digest (``xxh3_128``) so ``resume`` skips them (after checking the checksum).
 5. Write ``infos/<split>.parquet`` and, last, ``manifest.json``.
 
 Output bytes depend only on the inputs and the config (not on the executor, workers, interruptions or time).
@@ -40,8 +40,8 @@ from nusc_flowgt.gt._kernels import sweep_to_W
 from nusc_flowgt.io import (ShardCodec, ShardWriter, prefetch, read_pcd_bin, read_shard_index, remove_path,
                             time_lag_seconds, write_atomic, write_parquet_atomic)
 from nusc_flowgt.plan import SamplePlan, ScenePlan, make_plans, version_splits
-from nusc_flowgt.schema import (BUILD_FORMAT, MANIFEST_NAME, SCHEMA_VERSION, canonical_json, infos_arrow_schema,
-                                sha256_file)
+from nusc_flowgt.schema import (BUILD_FORMAT, DIGEST, MANIFEST_NAME, SCHEMA_VERSION, canonical_json, file_digest,
+                                infos_arrow_schema)
 
 #: The 13 tables of the official v1.0 layout (what the devkit loads).
 TABLE_NAMES: tuple[str, ...] = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor",
@@ -90,7 +90,7 @@ class BuildConfig:
 
 
 class Manifest(dict):  # type: ignore[type-arg]
-    """The build's ``manifest.json`` as a dict (keys in ``data_schema/v1/manifest.json``)."""
+    """The build's ``manifest.json`` as a dict (keys in ``data_schema/v2/manifest.json``)."""
 
     @property
     def counts(self) -> dict[str, int]:
@@ -216,7 +216,7 @@ def preflight(dataroot: Path, plans: Sequence[ScenePlan], progress: ProgressFn |
 
 @dataclass
 class SampleArrays:
-    """One sample's rows as the shard stores them (see ``data_schema/v1/shard.json``)."""
+    """One sample's rows as the shard stores them (see ``data_schema/v2/shard.json``)."""
 
     points: dict[str, np.ndarray]
     instances: dict[str, np.ndarray]
@@ -286,7 +286,7 @@ class SceneResult:
     """What a worker returns."""
 
     scene: str
-    sha256: str
+    digest: str
     samples: int
     #: The shard's index as :func:`nusc_flowgt.io.read_shard_index` reads it (so the infos need no re-read).
     index: dict[str, Any] | None = None
@@ -328,7 +328,7 @@ def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -
         raise
     finally:
         blosc.set_nthreads(threads)
-    return SceneResult(scene=plan.scene_name, sha256=digest, samples=n, index=writer.index)
+    return SceneResult(scene=plan.scene_name, digest=digest, samples=n, index=writer.index)
 
 
 # ---------------------------------------------------------------- output folder state
@@ -481,7 +481,7 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
         workers: scenes built in parallel: local processes (1 = in this process); with ``executor="ray"``
             Ray tasks in flight at once (0 = all; the cluster's free CPUs decide).
         resume: keep the finished shards of an interrupted (or finished) build after checking their
-            sha256; rebuild the rest. The result is byte-identical to an uninterrupted build.
+            digest; rebuild the rest. The result is byte-identical to an uninterrupted build.
         skip_invalid: skip samples with missing or truncated sweep files (recorded in the manifest)
             instead of stopping before writing anything.
         splits: devkit split names to build (default: all splits of the version).
@@ -539,7 +539,7 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
         old = _read_json(out / MANIFEST_NAME)
         if isinstance(old, dict):
             for e in old.get("shards", []):
-                done[e["scene"]] = {"scene": e["scene"], "sha256": e["sha256"], "skip": e.get("skip", []),
+                done[e["scene"]] = {"scene": e["scene"], DIGEST: e[DIGEST], "skip": e.get("skip", []),
                                     "input_bytes": e.get("input_bytes"), "software": old.get("software")}
         done.update(_journal_entries(out))
     else:
@@ -555,7 +555,7 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
                                            encoding="utf-8")
 
     # Jobs: scenes with at least one good sample whose shard is not already finished (same inputs,
-    # same skipped samples, same software, and the file's sha256 as recorded).
+    # same skipped samples, same software, and the file's digest as recorded).
     shard_rel = {p.scene_name: f"shards/{p.scene_name}.zarr.zip" for p in active}
     total_samples = sum(len(p.samples) - len(skips[p.scene_name]) for p in active)
     jobs: list[SceneJob] = []
@@ -565,8 +565,8 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
         path = out / shard_rel[p.scene_name]
         e = done.get(p.scene_name)
         if (resume and e is not None and path.is_file() and all(e.get(k) == v for k, v in key(p.scene_name).items())
-                and sha256_file(path) == e["sha256"]):
-            sha[p.scene_name] = e["sha256"]
+                and file_digest(path) == e[DIGEST]):
+            sha[p.scene_name] = e[DIGEST]
             finished_samples += len(p.samples) - len(skips[p.scene_name])
             continue
         jobs.append(SceneJob(plan=p, dataroot=str(dataroot), shard_path=str(path), config=config.to_dict(),
@@ -577,10 +577,10 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
     indexes: dict[str, dict[str, Any]] = {}
 
     def record(res: SceneResult) -> None:
-        sha[res.scene] = res.sha256
+        sha[res.scene] = res.digest
         if res.index is not None:
             indexes[res.scene] = res.index
-        _append_journal(out, {"scene": res.scene, "sha256": res.sha256, **key(res.scene)})
+        _append_journal(out, {"scene": res.scene, DIGEST: res.digest, **key(res.scene)})
 
     counter = [finished_samples]
 
@@ -603,7 +603,7 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
         rows = _infos_rows(p, rel, index, set(skips[p.scene_name]))
         rows_by_split[p.split].extend(rows)
         shard_entries.append({
-            "scene": p.scene_name, "split": p.split, "path": rel, "sha256": sha[p.scene_name],
+            "scene": p.scene_name, "split": p.split, "path": rel, DIGEST: sha[p.scene_name],
             "bytes": (out / rel).stat().st_size, "samples": len(rows),
             "points": int(index["point_count"].sum()), "instances": int(index["instance_count"].sum()),
             "dropped_nan_points": int(index["num_dropped_points"].sum()),
@@ -619,7 +619,7 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
     for split in want_splits:
         rel = f"infos/{split}.parquet"
         write_parquet_atomic(_rows_to_table(rows_by_split[split]), out / rel)
-        infos_entries.append({"split": split, "path": rel, "sha256": sha256_file(out / rel),
+        infos_entries.append({"split": split, "path": rel, DIGEST: file_digest(out / rel),
                               "samples": len(rows_by_split[split])})
     skipped = [{"token": s.token, "scene": p.scene_name, "problems": pre.bad_samples[s.token]}
                for p in plans for s in p.samples if s.token in pre.bad_samples]

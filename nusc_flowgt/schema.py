@@ -1,4 +1,4 @@
-"""The versioned description of a build (``data_schema/v1/*.json``) and the build validator.
+"""The versioned description of a build (``data_schema/v2/*.json``) and the build validator.
 
 The JSON files under ``data_schema/v<SCHEMA_VERSION>/`` are the one home of every column and
 array a build writes (name, dtype, shape, units, frame, meaning). The writers in
@@ -13,12 +13,12 @@ import hashlib
 import json
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import pyarrow as pa
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "data_schema" / f"v{SCHEMA_VERSION}"
 MANIFEST_NAME = "manifest.json"
 SHARD_FORMAT = "flowgt-shard"
@@ -32,7 +32,7 @@ _PRIMITIVES: dict[str, pa.DataType] = {
 
 @functools.lru_cache(maxsize=None)
 def load_schema(name: str) -> dict[str, Any]:
-    """The parsed ``data_schema/v1/<name>.json`` (``infos``, ``shard`` or ``manifest``)."""
+    """The parsed ``data_schema/v2/<name>.json`` (``infos``, ``shard`` or ``manifest``)."""
     path = SCHEMA_DIR / f"{name}.json"
     with open(path, encoding="utf-8") as f:
         spec: dict[str, Any] = json.load(f)
@@ -78,9 +78,22 @@ def canonical_json(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"))
 
 
-def sha256_file(path: Path, bufsize: int = 1 << 20) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
+#: The checksum of every file a build lists (manifest field name): XXH3 128-bit, 32 hex digits, the
+#: same as ``xxh128sum`` prints. Non-cryptographic: it detects corrupted, truncated or swapped
+#: files at about 7 GB/s (sha256 runs at about 1.5 GB/s and was a tenth of the build's time).
+DIGEST: Final[str] = "xxh3_128"
+
+
+def new_digest() -> Any:
+    """A fresh :data:`DIGEST` hasher (``update(bytes)``, ``hexdigest()``)."""
+    import xxhash
+
+    return xxhash.xxh3_128()
+
+
+def file_digest(path: Path, bufsize: int = 1 << 22) -> str:
+    """:data:`DIGEST` of a file's bytes, hex."""
+    h = new_digest()
     with open(path, "rb") as f:
         while chunk := f.read(bufsize):
             h.update(chunk)
@@ -267,8 +280,8 @@ def validate_build(out: Path | str, *, deep: bool = True) -> list[str]:
         if not path.is_file():
             problems.append(f"{entry['path']}: missing")
             continue
-        if sha256_file(path) != entry["sha256"]:
-            problems.append(f"{entry['path']}: sha256 differs from the manifest (file changed or corrupted)")
+        if file_digest(path) != entry[DIGEST]:
+            problems.append(f"{entry['path']}: {DIGEST} checksum differs from the manifest (file changed or corrupted)")
         pq_problems, table = _check_parquet(path, entry)
         problems += pq_problems
         if table is None or pq_problems:
@@ -304,8 +317,8 @@ def validate_build(out: Path | str, *, deep: bool = True) -> list[str]:
             continue
         if path.stat().st_size != entry["bytes"]:
             problems.append(f"{entry['path']}: {path.stat().st_size} bytes, manifest says {entry['bytes']}")
-        if sha256_file(path) != entry["sha256"]:
-            problems.append(f"{entry['path']}: sha256 differs from the manifest (file changed or corrupted)")
+        if file_digest(path) != entry[DIGEST]:
+            problems.append(f"{entry['path']}: {DIGEST} checksum differs from the manifest (file changed or corrupted)")
             continue
         if deep:
             problems += _check_shard(out, entry, nsweeps, rows_by_shard.get(entry["path"], []))

@@ -120,6 +120,6 @@ def make_db(root, samples: list[Sample], margin: float = 0.1, min_points: int = 
         save_part(EntryBatch.concat([extract_entries(s, min_points)], k), p)
         parts.append(p)
     meta = {"config": {"split": "train", "min_points": min_points},
-            "build": {"manifest_sha256": "0" * 64, "config_sha256": "0" * 64, "nsweeps": k, "box_margin": margin},
+            "build": {"manifest_xxh3_128": "0" * 32, "config_sha256": "0" * 64, "nsweeps": k, "box_margin": margin},
             "counts": {"samples": len(samples)}}
     write_gtdb(root / "gtdb", parts, k, meta)

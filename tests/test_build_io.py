@@ -9,7 +9,7 @@ import zarr
 import zarr.storage
 
 from nusc_flowgt.io import ShardCodec, ShardWriter, read_shard_index, time_lag_seconds
-from nusc_flowgt.schema import array_shape, shard_arrays, sha256_file
+from nusc_flowgt.schema import array_shape, shard_arrays, file_digest
 
 K = 3
 
@@ -47,7 +47,7 @@ def test_round_trip_with_edge_and_empty_chunks(tmp_path: Path, chunk: int) -> No
         n = pts["xyz"].shape[0]
         w.add_sample(f"tok{i}", pts, inst, np.array([n]), time_lag_seconds(10, np.array([10])), i)
     digest = w.finish()
-    assert digest == sha256_file(path) and not (tmp_path / ".tmp-scene.zarr.zip").exists()
+    assert digest == file_digest(path) and not (tmp_path / ".tmp-scene.zarr.zip").exists()
 
     g = zarr.open_group(zarr.storage.ZipStore(path, mode="r"), mode="r")
     assert g.attrs["sample_tokens"] == ["tok0", "tok1", "tok2", "tok3"]

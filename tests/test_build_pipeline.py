@@ -219,7 +219,7 @@ def test_manifest_records_config_counts_and_checksums(build: Path, reader: Build
     assert m["counts"]["scenes"] == len(list((build / "shards").glob("*.zarr.zip")))
     assert m["counts"]["input_bytes"] > 0 and m["counts"]["shard_bytes"] > 0
     assert {e["path"] for e in m["shards"]} == {f"shards/{p.name}" for p in (build / "shards").iterdir()}
-    assert all(len(e["sha256"]) == 64 for e in m["shards"] + m["infos"])
+    assert all(len(e["xxh3_128"]) == 32 for e in m["shards"] + m["infos"])
 
 
 def _strings(obj: Any) -> list[str]:

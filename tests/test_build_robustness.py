@@ -21,7 +21,7 @@ from _build_support import SPLITS, VERSION, cached_build, materialize, mirror_da
 from nusc_flowgt.build import BuildConfig, BuildProgress, build_infos
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.io import BuildReader
-from nusc_flowgt.schema import sha256_file, validate_build
+from nusc_flowgt.schema import file_digest, validate_build
 
 
 @pytest.fixture(scope="module")
@@ -223,7 +223,7 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path: Path, ref: Path, synthe
     assert (out / first["path"]).is_file()
     assert not (out / manifest["shards"][1]["path"]).exists()
     assert list((out / "shards").glob(".tmp-*"))            # the half-written one is a temporary
-    assert sha256_file(out / first["path"]) == first["sha256"]
+    assert file_digest(out / first["path"]) == first["xxh3_128"]
     mtime = (out / first["path"]).stat().st_mtime_ns
 
     events: list[BuildProgress] = []
@@ -257,7 +257,7 @@ def test_resume_rebuilds_a_scene_whose_inputs_changed(tmp_path: Path, ref: Path,
     path.write_bytes(path.read_bytes()[:-20])  # one point less, still a valid file
     m = build_infos(root, VERSION, out, splits=list(SPLITS), resume=True)
     changed = [e["scene"] for e in m["shards"]
-               if e["sha256"] != next(r["sha256"] for r in manifest["shards"] if r["scene"] == e["scene"])]
+               if e["xxh3_128"] != next(r["xxh3_128"] for r in manifest["shards"] if r["scene"] == e["scene"])]
     assert changed == [nusc.get("scene", nusc.get("sample", token)["scene_token"])["name"]]
     assert BuildReader(out).info(token)["point_count"] == BuildReader(ref).info(token)["point_count"] - 1
     assert validate_build(out) == []
@@ -279,7 +279,7 @@ def test_validate_catches_a_corrupted_shard(tmp_path: Path, ref: Path) -> None:
     data[100] ^= 0x01
     shard.write_bytes(bytes(data))
     problems = validate_build(out)
-    assert any(shard.name in p and "sha256" in p for p in problems)
+    assert any(shard.name in p and "xxh3_128" in p for p in problems)
 
 
 def test_validate_catches_a_wrong_column_even_with_a_fixed_checksum(tmp_path: Path, ref: Path) -> None:
@@ -292,11 +292,11 @@ def test_validate_catches_a_wrong_column_even_with_a_fixed_checksum(tmp_path: Pa
     table = table.rename_columns([("point_cnt" if n == "point_count" else n) for n in table.schema.names])
     pq.write_table(table, path)
     problems = validate_build(out)
-    assert any("sha256" in p and path.name in p for p in problems)
+    assert any("xxh3_128" in p and path.name in p for p in problems)
     m = json.loads((out / "manifest.json").read_text())
     for e in m["infos"]:
         if e["path"].endswith(path.name):
-            e["sha256"] = sha256_file(path)  # a consistent checksum: only the schema check can tell
+            e["xxh3_128"] = file_digest(path)  # a consistent checksum: only the schema check can tell
     (out / "manifest.json").write_text(json.dumps(m))
     problems = validate_build(out)
     assert any("'timestamp'" in p and "double" in p for p in problems)

@@ -22,7 +22,7 @@ from nusc_flowgt.build import BuildConfig, BuildProgress, build_infos
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.executor import ExecutorConfig, check_reachable, run_tasks
 from nusc_flowgt.gtdb import build_gtdb
-from nusc_flowgt.schema import sha256_file
+from nusc_flowgt.schema import file_digest
 
 HAVE_RAY = importlib.util.find_spec("ray") is not None
 needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="ray is not installed (optional extra: pip install .[ray])")
@@ -143,7 +143,7 @@ def test_ray_resume_keeps_good_shards_and_rebuilds_a_corrupted_one(ray_instance:
     good_mtime = good.stat().st_mtime_ns
     build_infos(synthetic_mini, VERSION, out, splits=list(SPLITS), resume=True, executor="ray", workers=0)
     assert good.stat().st_mtime_ns == good_mtime             # checksum matched: kept, not rebuilt
-    assert sha256_file(bad) == sha256_file(ref / "shards" / bad.name)
+    assert file_digest(bad) == file_digest(ref / "shards" / bad.name)
     assert tree_digest(out) == tree_digest(ref)
 
 

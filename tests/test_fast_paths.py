@@ -8,7 +8,7 @@
   and is the float32 formula of the docstrings to the bit; a static box's flow is exactly 0;
   float32 and float64 points (and uint8 / int64 sweeps) give the same ground truth to the bit;
 * the per-sweep float32 transform equals the float64 one, also with a non-finite ring column;
-* the shard writer: cached zarr metadata equals zarr's own, the streamed sha256 equals the file's,
+* the shard writer: cached zarr metadata equals zarr's own, the streamed digest equals the file's,
   the shuffle policy is what each zarr.json records.
 """
 from __future__ import annotations
@@ -29,7 +29,7 @@ from nusc_flowgt.geometry import make_transform, quat_from_yaw, quat_to_rotmat
 from nusc_flowgt.gt import GTConfig, Track, assign_points_to_boxes, compute_sample_gt, point_flows
 from nusc_flowgt.gt.labels import FLOW_NOISE, MAX_GROUPS, TIE_TOLERANCE_M, _flow_table
 from nusc_flowgt.io import SHUFFLE_BY_ARRAY, ShardCodec, ShardWriter, time_lag_seconds
-from nusc_flowgt.schema import array_shape, shard_arrays, sha256_file
+from nusc_flowgt.schema import array_shape, shard_arrays, file_digest
 
 
 def _slack_ref(p: np.ndarray, grp: np.ndarray, c: np.ndarray, r: np.ndarray, he: np.ndarray) -> np.ndarray:
@@ -343,12 +343,12 @@ def _write_shard(path: Path, samples: int, codec: ShardCodec) -> tuple[str, list
 
 
 @pytest.mark.parametrize("policy", ["by-array", "by-size"])
-def test_shard_metadata_is_zarrs_own_and_the_sha256_is_the_files(tmp_path: Path, policy: str) -> None:
+def test_shard_metadata_is_zarrs_own_and_the_digest_is_the_files(tmp_path: Path, policy: str) -> None:
     codec = ShardCodec(point_chunk=256, instance_chunk=4, shuffle_policy=policy)
     for samples in (2, 5):                                          # two lengths: the second reuses the cache
         path = tmp_path / f"s{samples}.zarr.zip"
         digest, rows = _write_shard(path, samples, codec)
-        assert digest == sha256_file(path)
+        assert digest == file_digest(path)
         with zipfile.ZipFile(path) as zf:
             docs = {n: zf.read(n) for n in zf.namelist() if n.endswith("zarr.json")}
         g = zarr.open_group(zarr.storage.ZipStore(path, mode="r"), mode="r")

@@ -11,7 +11,7 @@ from _gtdb_samples import DT, Obj, box_at, make_db, make_sample
 
 import nusc_flowgt.gtdb.store as store
 from nusc_flowgt.gtdb import GTDatabase, bev_overlap, extract_entries, points_in_box, validate_gtdb
-from nusc_flowgt.schema import sha256_file
+from nusc_flowgt.schema import file_digest
 
 OBJS = [
     Obj((12.0, 3.0, -1.0), velocity=(10.0, 0.0), token="car-fast"),
@@ -158,13 +158,13 @@ def test_validate_finds_corruption(built, tmp_path: Path) -> None:
     raw = bytearray(pts.read_bytes())
     raw[200] ^= 0xFF
     pts.write_bytes(bytes(raw))
-    assert any("sha256" in p for p in validate_gtdb(tmp_path))
+    assert any("xxh3_128" in p for p in validate_gtdb(tmp_path))
     # A wrong column, with the checksum updated so that only the schema check can see it.
     make_db(tmp_path, samples)
     idx = tmp_path / "gtdb" / "index.parquet"
     pq.write_table(pq.read_table(idx).drop_columns(["dynamic"]), idx)
     man = json.loads((tmp_path / "gtdb" / "manifest.json").read_text())
-    man["files"]["index.parquet"] = {"bytes": idx.stat().st_size, "sha256": sha256_file(idx)}
+    man["files"]["index.parquet"] = {"bytes": idx.stat().st_size, "xxh3_128": file_digest(idx)}
     (tmp_path / "gtdb" / "manifest.json").write_text(json.dumps(man))
     assert any("columns" in p for p in validate_gtdb(tmp_path))
     assert validate_gtdb(tmp_path / "nothing")[0].startswith("gtdb/manifest.json: missing")
@@ -197,7 +197,7 @@ def test_validate_checks_the_content(built, tmp_path: Path) -> None:
     raw[off] ^= 0xFF
     pts.write_bytes(bytes(raw))
     man = json.loads((tmp_path / "gtdb" / "manifest.json").read_text())
-    man["files"]["points.zarr.zip"] = {"bytes": pts.stat().st_size, "sha256": sha256_file(pts)}
+    man["files"]["points.zarr.zip"] = {"bytes": pts.stat().st_size, "xxh3_128": file_digest(pts)}
     (tmp_path / "gtdb" / "manifest.json").write_text(json.dumps(man))
     assert any("cannot be read" in p for p in validate_gtdb(tmp_path))
 

@@ -18,7 +18,7 @@ from nusc_flowgt.executor import ExecutorConfig, run_tasks
 from nusc_flowgt.gtdb.entries import EntryBatch, extract_entries
 from nusc_flowgt.gtdb.store import (GTDB_DIR, MANIFEST_NAME, read_gtdb_manifest, save_part, write_gtdb)
 from nusc_flowgt.io import BuildReader, fsync_dir, remove_path, write_atomic
-from nusc_flowgt.schema import canonical_json, sha256_file
+from nusc_flowgt.schema import DIGEST, canonical_json, file_digest
 
 #: Samples per part file (fixed, so the parts do not depend on the number of workers).
 SAMPLES_PER_PART = 32
@@ -53,7 +53,7 @@ def gtdb_config(reader: BuildReader, split: str, min_points: int) -> dict[str, A
                           "`flowgt build-infos`")
     return {
         "config": {"split": split, "min_points": int(min_points)},
-        "build": {"manifest_sha256": sha256_file(reader.out / "manifest.json"),
+        "build": {f"manifest_{DIGEST}": file_digest(reader.out / "manifest.json"),
                   "config_sha256": str(reader.manifest.get("config_sha256", "")),
                   "nsweeps": int(reader.nsweeps), "box_margin": float(margin)},
     }

@@ -1,6 +1,6 @@
 """The GT database on disk (``OUT/gtdb/``): writing it, reading it (:class:`GTDatabase`), validating it.
 
-Layout (described column by column in ``data_schema/v1/gtdb.json``):
+Layout (described column by column in ``data_schema/v2/gtdb.json``):
 
 * ``gtdb/index.parquet`` - one row per entry (sample x instance), see :class:`EntryBatch`;
 * ``gtdb/points.zarr.zip`` - a Zarr v3 group with one array per point field (``xyz``, ``intensity``,
@@ -8,7 +8,7 @@ Layout (described column by column in ``data_schema/v1/gtdb.json``):
   Arrays use the sharding codec without compression, so each shard is one contiguous block in the
   (uncompressed) zip and :class:`GTDatabase` memory-maps it: reading an entry copies exactly its
   rows, and DataLoader workers share the pages. zarr alone reads the same file;
-* ``gtdb/manifest.json`` - config, counts and the sha256 of both files, written last.
+* ``gtdb/manifest.json`` - config, counts and the digest (``xxh3_128``) of both files, written last.
 
 The folder is assembled as ``OUT/.gtdb-tmp/gtdb`` and renamed to ``OUT/gtdb`` when complete.
 """
@@ -31,8 +31,8 @@ from nusc_flowgt._types import NDArrayInt
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.gtdb.entries import EntryBatch
 from nusc_flowgt.io import remove_path, write_atomic, write_parquet_atomic
-from nusc_flowgt.schema import (SCHEMA_VERSION, arrow_type, json_field_problems, load_schema, read_json_object,
-                                sha256_file)
+from nusc_flowgt.schema import (DIGEST, SCHEMA_VERSION, arrow_type, file_digest, json_field_problems, load_schema,
+                                read_json_object)
 
 GTDB_DIR = "gtdb"
 GTDB_FORMAT = "flowgt-gtdb"
@@ -55,12 +55,12 @@ FLOW_CHECK_TOL_M = 1e-3
 # ---------------------------------------------------------------- schema
 
 def gtdb_columns() -> list[dict[str, Any]]:
-    """Column specs of ``index.parquet`` (``data_schema/v1/gtdb.json``)."""
+    """Column specs of ``index.parquet`` (``data_schema/v2/gtdb.json``)."""
     return list(load_schema("gtdb")["columns"])
 
 
 def gtdb_arrays() -> list[dict[str, Any]]:
-    """Array specs of ``points.zarr.zip`` (``data_schema/v1/gtdb.json``)."""
+    """Array specs of ``points.zarr.zip`` (``data_schema/v2/gtdb.json``)."""
     return list(load_schema("gtdb")["arrays"])
 
 
@@ -261,7 +261,7 @@ def write_gtdb(dst: Path, batches: Sequence[Path], nsweeps: int, meta: dict[str,
         "layout": {"shard_rows": writer.shard, "chunk_rows": writer.chunk},
         "counts": {"samples": int(meta.get("counts", {}).get("samples", 0)), "entries": int(table.num_rows),
                    "points": total, "entries_by_class": dict(sorted(by_class.items()))},
-        "files": {name: {"bytes": (dst / name).stat().st_size, "sha256": sha256_file(dst / name)}
+        "files": {name: {"bytes": (dst / name).stat().st_size, DIGEST: file_digest(dst / name)}
                   for name in (INDEX_NAME, POINTS_NAME)},
     }
     write_atomic(dst / MANIFEST_NAME, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
@@ -562,7 +562,7 @@ class GTDatabase:
 # ---------------------------------------------------------------- validation
 
 def validate_gtdb(out: Path | str) -> list[str]:
-    """Check ``OUT/gtdb`` against ``data_schema/v1/gtdb.json``, its manifest's checksums and counts,
+    """Check ``OUT/gtdb`` against ``data_schema/v2/gtdb.json``, its manifest's checksums and counts,
     and its own consistency (offsets, per-sweep counts, ``flow == motion @ p - p``, memory-mapped
     reads equal zarr's).
 
@@ -586,8 +586,9 @@ def validate_gtdb(out: Path | str) -> list[str]:
         path, want = root / name, manifest["files"].get(name, {})
         if not path.is_file():
             problems.append(f"{rel}/{name}: missing")
-        elif path.stat().st_size != want.get("bytes") or sha256_file(path) != want.get("sha256"):
-            problems.append(f"{rel}/{name}: size or sha256 differs from the manifest (corrupted or replaced)")
+        elif path.stat().st_size != want.get("bytes") or file_digest(path) != want.get(DIGEST):
+            problems.append(f"{rel}/{name}: size or {DIGEST} checksum differs from the manifest "
+                            "(corrupted or replaced)")
     if problems:
         return problems
     k = int(manifest["build"]["nsweeps"])
