@@ -14,12 +14,14 @@ Compares, per core and in one run:
 Before each timed run the input files are dropped from the page cache (``posix_fadvise DONTNEED``
 on the bench's own files), so every pipeline reads from disk. The table load (the same devkit
 ``NuScenes`` load for everyone) is timed separately and left out of the per-sample times. Both
-pipelines are warmed up first (one untimed build, two untimed reference samples); with
-``--repeats N`` each timed run is repeated and the medians are reported (use it on a busy machine).
+pipelines are warmed up first (one untimed build, two untimed reference samples). ``--repeats N``
+runs N rounds of (build, reference, floor), alternating so that the shared machine's load hits all
+three alike; ratios are taken within each round and their median is reported (use N >= 3 on a busy
+machine).
 
 Usage::
 
-    .venv/bin/python bench/bench_build.py [--scenes 2] [--duration 20] [--seed 0] [--repeats 1]
+    .venv/bin/python bench/bench_build.py [--scenes 2] [--duration 20] [--seed 0] [--repeats 3]
         [--work bench/_work/build]
 """
 from __future__ import annotations
@@ -166,8 +168,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=ROOT / "bench" / "_work" / "build")
     ap.add_argument("--reference-samples", type=int, default=0, help="samples for the reference (0 = all)")
-    ap.add_argument("--repeats", type=int, default=1,
-                    help="timed runs of each pipeline (one-core build, reference, floor); medians are reported")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="rounds of (one-core build, reference, floor); medians of the per-round ratios are reported")
     args = ap.parse_args()
 
     from nusc_flowgt.synthetic import make_synthetic
@@ -206,22 +208,13 @@ def main() -> None:
     for t in tokens[:2]:
         reference_sample(nusc, t, BuildConfig().nsweeps, cfg.box_margin, cfg.dynamic_threshold, ref_dir)
 
-    # 1. build-infos on one core (in-process), then on 2 workers
-    runs = [timed_build(data, work / "build-w1", workers=1) for _ in range(reps)]
-    t_build, c_build = float(np.median([r[0] for r in runs])), float(np.median([r[1] for r in runs]))
-    t_build_tables, manifest = runs[-1][2], runs[-1][3]
-    rss_main_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    t_build2, _, _, manifest2 = timed_build(data, work / "build-w2", workers=2)
-    first1, first2 = manifest["_first_sample_s"], manifest2["_first_sample_s"]
-    rss_child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    n = manifest["counts"]["samples"]
-
-    # 1b. the GT math alone (nusc_flowgt.gt.compute_sample_gt) on the same samples, for the breakdown
-    c_gt = gt_math_seconds(nusc, data)
-
-    # 2. the reference pipeline
-    ref_runs = []
+    # 1-3. Rounds of: build-infos on one core (in-process), the reference pipeline, the I/O floor. The
+    #      pipelines alternate so that a change in the shared machine's load hits all three alike; each
+    #      ratio is taken within a round and the median over the rounds is reported.
+    floor_dir = work / "floor"
+    runs, ref_runs, floor_runs = [], [], []
     for _ in range(reps):
+        runs.append(timed_build(data, work / "build-w1", workers=1))
         shutil.rmtree(ref_dir, ignore_errors=True)
         ref_dir.mkdir(parents=True)
         drop_cache(files)
@@ -229,16 +222,29 @@ def main() -> None:
         ref_points = sum(reference_sample(nusc, t, BuildConfig().nsweeps, cfg.box_margin, cfg.dynamic_threshold,
                                           ref_dir) for t in ref_tokens)
         ref_runs.append((time.perf_counter() - t0, cpu_seconds() - c0))
-    t_ref, c_ref = float(np.median([r[0] for r in ref_runs])), float(np.median([r[1] for r in ref_runs]))
-
-    # 3. the I/O floor
-    floor_dir = work / "floor"
-    floor_runs = []
-    for _ in range(reps):
         shutil.rmtree(floor_dir, ignore_errors=True)
         drop_cache(files)
         floor_runs.append(io_floor(data, work / "build-w1", floor_dir))
+    t_build, c_build = float(np.median([r[0] for r in runs])), float(np.median([r[1] for r in runs]))
+    t_build_tables, manifest = runs[-1][2], runs[-1][3]
+    t_ref, c_ref = float(np.median([r[0] for r in ref_runs])), float(np.median([r[1] for r in ref_runs]))
     t_floor, c_floor = float(np.median([r[0] for r in floor_runs])), float(np.median([r[1] for r in floor_runs]))
+    n = manifest["counts"]["samples"]
+    nr = len(ref_tokens)
+    # per-round ratios: (reference per sample) / (build per sample), (build) / (floor); wall and CPU
+    speed_wall = float(np.median([(rr[0] / nr) / (br[0] / n) for br, rr in zip(runs, ref_runs)]))
+    speed_cpu = float(np.median([(rr[1] / nr) / (br[1] / n) for br, rr in zip(runs, ref_runs)]))
+    floor_wall = float(np.median([br[0] / fr[0] for br, fr in zip(runs, floor_runs)]))
+    floor_cpu = float(np.median([br[1] / fr[1] for br, fr in zip(runs, floor_runs)]))
+    rss_main_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    # 4. build-infos on 2 worker processes, once
+    t_build2, _, _, manifest2 = timed_build(data, work / "build-w2", workers=2)
+    first1, first2 = manifest["_first_sample_s"], manifest2["_first_sample_s"]
+    rss_child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+
+    # 5. the GT math alone (nusc_flowgt.gt.compute_sample_gt) on the same samples, for the breakdown
+    c_gt = gt_math_seconds(nusc, data)
 
     c = manifest["counts"]
     per_build = t_build / n
@@ -250,8 +256,7 @@ def main() -> None:
           f"{boxes_per_sample:.1f} boxes/sample, {c['points'] / n:,.0f} points/sample")
     print(f"table load (devkit, same for all, excluded below): {t_tables:.2f} s here, "
           f"{t_build_tables:.2f} s inside build-infos")
-    nr = len(ref_tokens)
-    print(f"per sample, one core    wall ms    CPU ms   (after a warm-up; median of {reps} run(s))")
+    print(f"per sample, one core    wall ms    CPU ms   (after a warm-up; median of {reps} round(s))")
     print(f"build-infos           {per_build * 1e3:9.1f} {c_build / n * 1e3:9.1f}   ({t_build:.2f} s for {n} samples)")
     print(f"reference (devkit)    {per_ref * 1e3:9.1f} {c_ref / nr * 1e3:9.1f}   ({nr} samples, "
           f"{ref_points / nr:,.0f} points/sample)")
@@ -261,10 +266,10 @@ def main() -> None:
           f"{os.cpu_count()} cores, shared; {len(nusc.scene)} scenes)")
     print(f"  first sample done after {first2:.2f} s with 2 worker processes ({first1:.2f} s in-process): "
           "worker start-up, paid once per build")
-    print(f"speed-up vs reference : {per_ref / per_build:6.1f}x wall, {(c_ref / nr) / (c_build / n):6.1f}x CPU "
-          "(target >= 15x)")
-    print(f"build / I/O floor     : {per_build / per_floor:6.1f}x wall, {(c_build / n) / (c_floor / n):6.1f}x CPU "
-          "(target <= 2x)")
+    print(f"speed-up vs reference : {speed_wall:6.1f}x wall, {speed_cpu:6.1f}x CPU (target >= 15x; median of "
+          "the per-round ratios)")
+    print(f"build / I/O floor     : {floor_wall:6.1f}x wall, {floor_cpu:6.1f}x CPU (target <= 2x; the floor mostly "
+          "waits for the disk, so its CPU time is small)")
     print(f"shard / input bytes   : {ratio_bytes:6.3f}    (target <= 0.75; {c['shard_bytes'] / 1e6:.1f} MB / "
           f"{c['input_bytes'] / 1e6:.1f} MB)")
     print(f"peak RSS: main process {rss_main_mb:.0f} MB (devkit tables included), "
