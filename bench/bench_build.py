@@ -276,8 +276,9 @@ def main() -> None:
           f"largest worker {rss_child_mb:.0f} MB")
     proj = TRAINVAL_SAMPLES * per_build / 2
     proj_ref = TRAINVAL_SAMPLES * per_ref / 2
-    print(f"projected v1.0-trainval ({TRAINVAL_SAMPLES:,} samples) on 2 cores: {proj / 3600:.2f} h "
-          f"(+ table load), reference {proj_ref / 3600:.1f} h")
+    print(f"projected v1.0-trainval ({TRAINVAL_SAMPLES:,} samples) on 2 cores: {proj / 3600:.2f} h at perfect "
+          f"scaling, {proj * 2 / 1.4 / 3600:.2f} h at the 1.4x that bench_scale.py measures here (+ table load); "
+          f"reference {proj_ref / 3600:.1f} h")
 
 
 if __name__ == "__main__":

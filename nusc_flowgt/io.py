@@ -508,6 +508,146 @@ def read_shard_index(path: Path | str) -> dict[str, Any]:
         store.close()
 
 
+#: The codec pipeline :class:`ShardFile` decodes itself (what :class:`ShardWriter` writes).
+_FAST_CODECS: Final[tuple[str, ...]] = ("bytes", "blosc")
+
+
+class ShardFile:
+    """Rows of a shard's arrays, read straight from the zip: the chunk entries are located once, CRC-checked
+    and Blosc-decoded here, without zarr's per-read machinery (about 10x faster for one sample).
+
+    Only the layout :class:`ShardWriter` writes is decoded here (Zarr v3, C order, chunked along axis 0
+    only, ``bytes`` little-endian + ``blosc`` codecs, default ``c/`` chunk keys, STORED zip entries);
+    :meth:`open` falls back to zarr for anything else. The last decoded chunk of each array is kept,
+    so reading the samples of a shard in order decodes each chunk once.
+
+    Args:
+        path: a ``.zarr.zip`` shard.
+
+    Raises:
+        ValueError: the shard's layout is not the one described above (use zarr instead).
+    """
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        self._f = open(self.path, "rb")
+        try:
+            self._zip = zipfile.ZipFile(self._f)
+            self._entries = {i.filename: i for i in self._zip.infolist()}
+            if any(i.compress_type != zipfile.ZIP_STORED for i in self._entries.values()):
+                raise ValueError(f"{self.path}: compressed zip entries")
+        except BaseException:
+            self._f.close()
+            raise
+        self._meta: dict[str, tuple[tuple[int, ...], int, np.dtype, Any]] = {}
+        self._last: dict[str, tuple[int, np.ndarray]] = {}
+        self._attrs: dict[str, Any] | None = None
+
+    @classmethod
+    def open(cls, path: Path | str) -> Any:
+        """A :class:`ShardFile`, or a zarr-backed reader with the same ``rows`` / ``attrs`` / ``close``."""
+        try:
+            reader = cls(path)
+        except (ValueError, zipfile.BadZipFile):
+            return _ZarrShard(path)
+        try:
+            reader.attrs  # noqa: B018 - parse the root metadata now, so a foreign layout falls back here
+            for spec in shard_arrays("point") + shard_arrays("instance") + shard_arrays("sample"):
+                reader.meta(spec["name"])
+        except (ValueError, KeyError):
+            reader.close()
+            return _ZarrShard(path)
+        return reader
+
+    def _bytes(self, key: str) -> bytes | None:
+        info = self._entries.get(key)
+        if info is None:
+            return None
+        with self._zip.open(info) as f:  # checks the entry's CRC-32
+            return f.read()
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """The root group's attributes."""
+        if self._attrs is None:
+            raw = self._bytes("zarr.json")
+            if raw is None:
+                raise ValueError(f"{self.path}: no zarr.json")
+            doc = json.loads(raw)
+            if doc.get("zarr_format") != 3 or doc.get("node_type") != "group":
+                raise ValueError(f"{self.path}: not a Zarr v3 group")
+            self._attrs = dict(doc.get("attributes", {}))
+        return self._attrs
+
+    def meta(self, name: str) -> tuple[tuple[int, ...], int, np.dtype, Any]:
+        """``(shape, rows per chunk, dtype, fill value)`` of array ``name``."""
+        if name not in self._meta:
+            raw = self._bytes(f"{name}/zarr.json")
+            if raw is None:
+                raise KeyError(f"{self.path}: no array {name!r}")
+            doc = json.loads(raw)
+            shape = tuple(int(d) for d in doc["shape"])
+            chunks = tuple(int(d) for d in doc["chunk_grid"]["configuration"]["chunk_shape"])
+            codecs = doc.get("codecs", [])
+            if (doc.get("node_type") != "array" or doc["chunk_grid"].get("name") != "regular"
+                    or chunks[1:] != shape[1:] or [c.get("name") for c in codecs] != list(_FAST_CODECS)
+                    or codecs[0].get("configuration", {}).get("endian", "little") != "little"
+                    or doc.get("chunk_key_encoding") != {"name": "default", "configuration": {"separator": "/"}}
+                    or doc.get("storage_transformers")):
+                raise ValueError(f"{self.path}: array {name} has a layout this reader does not decode")
+            dtype = np.dtype(doc["data_type"]).newbyteorder("<")
+            self._meta[name] = (shape, chunks[0], dtype, doc.get("fill_value", 0))
+        return self._meta[name]
+
+    def _chunk(self, name: str, c: int) -> np.ndarray:
+        last = self._last.get(name)
+        if last is not None and last[0] == c:
+            return last[1]
+        shape, rows, dtype, fill = self.meta(name)
+        raw = self._bytes(f"{name}/c/{c}" + "/0" * (len(shape) - 1))
+        if raw is None:                          # never written: all fill value
+            arr = np.full((rows,) + shape[1:], fill, dtype=dtype)
+        else:
+            from numcodecs import blosc
+
+            arr = np.frombuffer(blosc.decompress(raw), dtype=dtype).reshape((rows,) + shape[1:])
+        self._last[name] = (c, arr)
+        return arr
+
+    def rows(self, name: str, start: int, stop: int) -> np.ndarray:
+        """Rows ``start:stop`` of array ``name`` (a new array)."""
+        shape, rows, dtype, _ = self.meta(name)
+        stop = min(stop, shape[0])
+        out = np.empty((max(stop - start, 0),) + shape[1:], dtype=dtype.newbyteorder("="))
+        i = start
+        while i < stop:
+            c = i // rows
+            j = min(stop, (c + 1) * rows)
+            out[i - start:j - start] = self._chunk(name, c)[i - c * rows:j - c * rows]
+            i = j
+        return out
+
+    def close(self) -> None:
+        """Close the file."""
+        self._last.clear()
+        self._zip.close()
+        self._f.close()
+
+
+class _ZarrShard:
+    """:class:`ShardFile`'s interface over zarr itself (any layout zarr reads)."""
+
+    def __init__(self, path: Path | str) -> None:
+        self._group, self._store = open_shard(path)
+        self.attrs = dict(self._group.attrs)
+
+    def rows(self, name: str, start: int, stop: int) -> np.ndarray:
+        return np.asarray(self._group[name][start:stop])
+
+    def close(self) -> None:
+        self._store.close()
+
+
 class BuildReader:
     """Read a finished build: infos (Parquet) and samples with all GT (from the shards).
 
@@ -539,7 +679,7 @@ class BuildReader:
                               f"nusc_flowgt reads {SCHEMA_VERSION!r}: rebuild, or install the matching version")
         self._infos: dict[str, pa.Table] = {}
         self._index: dict[str, tuple[str, int]] | None = None
-        self._shards: OrderedDict[str, tuple[Any, Any]] = OrderedDict()
+        self._shards: OrderedDict[str, Any] = OrderedDict()
         self._pid = os.getpid()
         self._max_open = max_open_shards
 
@@ -586,36 +726,41 @@ class BuildReader:
         split, i = self._locate(token)
         return self.infos(split).slice(i, 1).to_pylist()[0]
 
-    def _group(self, rel: str) -> Any:
+    def _shard(self, rel: str) -> Any:
         if os.getpid() != self._pid:  # forked: file handles are shared with the parent, reopen
             self._shards = OrderedDict()
             self._pid = os.getpid()
         if rel in self._shards:
             self._shards.move_to_end(rel)
-            return self._shards[rel][0]
+            return self._shards[rel]
         path = self.out / rel
         if not path.is_file():
             raise FlowGTError(f"shard {path} is missing: the build is incomplete; run `flowgt validate {self.out}`")
-        self._shards[rel] = open_shard(path)
+        self._shards[rel] = ShardFile.open(path)
         while len(self._shards) > self._max_open:
-            _, (_, store) = self._shards.popitem(last=False)
-            store.close()
-        return self._shards[rel][0]
+            _, old = self._shards.popitem(last=False)
+            old.close()
+        return self._shards[rel]
 
     def read(self, token: str) -> Sample:
         """The sample with its multi-sweep points in W and all GT (see :class:`nusc_flowgt.sample.Sample`)."""
         row = self.info(token)
-        g = self._group(row["shard"])
+        g = self._shard(row["shard"])
         p0, n = int(row["point_offset"]), int(row["point_count"])
         i0, m = int(row["instance_offset"]), int(row["instance_count"])
         si = int(row["shard_sample_index"])
-        pts = slice(p0, p0 + n)
-        ins = slice(i0, i0 + m)
-        sweep_index: NDArrayU8 = g["sweep_index"][pts]
-        lag = g["sweep_time_lag"][si]
+
+        def pts(name: str) -> np.ndarray:
+            return g.rows(name, p0, p0 + n)
+
+        def ins(name: str) -> np.ndarray:
+            return g.rows(name, i0, i0 + m)
+
+        sweep_index: NDArrayU8 = pts("sweep_index")
+        lag = g.rows("sweep_time_lag", si, si + 1)[0]
         points = np.empty((n, 5), np.float32)
-        points[:, :3] = g["xyz"][pts]
-        points[:, 3] = g["intensity"][pts]
+        points[:, :3] = pts("xyz")
+        points[:, 3] = pts("intensity")
         points[:, 4] = lag[sweep_index] if n else 0
         k = self.nsweeps
         velocity = np.array(row["gt_velocity"], np.float32).reshape(m, 3)
@@ -623,20 +768,20 @@ class BuildReader:
             token=row["token"], scene=row["scene_name"], timestamp=int(row["timestamp"]),
             global_T_W=np.array(row["global_T_W"], np.float64).reshape(4, 4),
             num_sweeps=int(row["num_sweeps"]), points=points, sweep_index=sweep_index,
-            instance=g["instance"][pts].astype(np.int32), segment=g["segment"][pts],
-            flow=g["flow"][pts], flow_valid=g["flow_valid"][pts],
+            instance=pts("instance").astype(np.int32), segment=pts("segment"),
+            flow=pts("flow"), flow_valid=pts("flow_valid"),
             instance_tokens=list(row["instance_tokens"]), instance_class=list(row["gt_names"]),
-            instance_dynamic=g["dynamic"][ins], instance_annotated=g["annotated"][ins],
-            motions=g["motions"][ins].reshape(m, k, 4, 4), motion_valid=g["motion_valid"][ins].reshape(m, k),
-            boxes=g["boxes"][ins].reshape(m, 7), boxes_sweep=g["boxes_sweep"][ins].reshape(m, k, 7),
-            box_source=g["box_source"][ins].reshape(m, k), velocity=velocity,
+            instance_dynamic=ins("dynamic"), instance_annotated=ins("annotated"),
+            motions=ins("motions").reshape(m, k, 4, 4), motion_valid=ins("motion_valid").reshape(m, k),
+            boxes=ins("boxes").reshape(m, 7), boxes_sweep=ins("boxes_sweep").reshape(m, k, 7),
+            box_source=ins("box_source").reshape(m, k), velocity=velocity,
             num_lidar_pts=np.array(row["num_lidar_pts"], np.int32), attribute=list(row["attribute"]),
         )
 
     def close(self) -> None:
         """Close the open shards."""
-        for _, store in self._shards.values():
-            store.close()
+        for shard in self._shards.values():
+            shard.close()
         self._shards.clear()
 
     def __enter__(self) -> "BuildReader":
@@ -646,5 +791,5 @@ class BuildReader:
         self.close()
 
 
-__all__ = ["BuildReader", "ShardWriter", "ShardCodec", "read_pcd_bin", "time_lag_seconds", "open_shard",
+__all__ = ["BuildReader", "ShardFile", "ShardWriter", "ShardCodec", "read_pcd_bin", "time_lag_seconds", "open_shard",
            "read_shard_index", "prefetch", "write_atomic", "write_parquet_atomic", "remove_path", "fsync_dir"]

@@ -8,7 +8,7 @@ import pytest
 import zarr
 import zarr.storage
 
-from nusc_flowgt.io import ShardCodec, ShardWriter, read_shard_index, time_lag_seconds
+from nusc_flowgt.io import ShardCodec, ShardFile, ShardWriter, read_shard_index, time_lag_seconds
 from nusc_flowgt.schema import array_shape, shard_arrays, file_digest
 
 K = 3
@@ -65,6 +65,42 @@ def test_round_trip_with_edge_and_empty_chunks(tmp_path: Path, chunk: int) -> No
     lag = g["sweep_time_lag"][...]
     assert lag.shape == (4, K) and np.all(lag[:, 0] == 0) and np.all(np.isnan(lag[:, 1:]))
     _assert_index_equals_file(w, path)
+    _assert_fast_rows_equal_zarr(path, g)
+
+
+def _assert_fast_rows_equal_zarr(path: Path, g: zarr.Group) -> None:
+    """ShardFile (what BuildReader reads with) gives zarr's rows for every array and many row ranges,
+    including ranges across chunk borders, inside never-written (all-fill) chunks and past the end."""
+    f = ShardFile.open(path)
+    assert isinstance(f, ShardFile)
+    try:
+        assert f.attrs == dict(g.attrs)
+        for name in g.array_keys():
+            n = g[name].shape[0]
+            for a, b in [(0, n), (0, 0), (1, n - 1), (n // 3, 2 * n // 3), (n - 1, n), (0, n + 5)]:
+                want = g[name][a:b]
+                got = f.rows(name, a, b)
+                assert got.dtype == want.dtype and got.shape == want.shape, (name, a, b)
+                assert got.tobytes() == want.tobytes(), (name, a, b)
+    finally:
+        f.close()
+
+
+def test_shard_file_falls_back_to_zarr_for_another_layout(tmp_path: Path) -> None:
+    path = tmp_path / "other.zarr.zip"
+    store = zarr.storage.ZipStore(path, mode="w")
+    g = zarr.open_group(store, mode="w", attributes={"k": 1})
+    from zarr.codecs import ZstdCodec
+
+    data = np.arange(300, dtype=np.float32).reshape(100, 3)
+    g.create_array("xyz", shape=data.shape, chunks=(16, 3), dtype="float32", compressors=ZstdCodec())[...] = data
+    store.close()
+    f = ShardFile.open(path)
+    try:
+        assert not isinstance(f, ShardFile) and f.attrs == {"k": 1}
+        np.testing.assert_array_equal(f.rows("xyz", 10, 50), data[10:50])
+    finally:
+        f.close()
 
 
 def _assert_index_equals_file(w: ShardWriter, path: Path) -> None:
