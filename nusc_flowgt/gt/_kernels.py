@@ -295,8 +295,25 @@ def sweep_to_W(raw: npt.NDArray[np.float32], rot: npt.NDArray[np.float32], trans
     r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
     r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
     t0, t1, t2 = trans[0], trans[1], trans[2]
+    n = raw.shape[0]
+    # Fast path for the usual all-finite file: one branch-free check (0 * v is 0 for finite v, NaN for
+    # NaN / inf), then a loop without per-row tests.
+    probe = np.float32(0)
+    for i in range(n):
+        probe += np.float32(0) * raw[i, 0] + np.float32(0) * raw[i, 1] + np.float32(0) * raw[i, 2] \
+            + np.float32(0) * raw[i, 3]
+    if probe == 0 and not identity:
+        for i in range(n):
+            x = raw[i, 0]
+            y = raw[i, 1]
+            z = raw[i, 2]
+            xyz[i, 0] = ((r00 * x + r01 * y) + r02 * z) + t0
+            xyz[i, 1] = ((r10 * x + r11 * y) + r12 * z) + t1
+            xyz[i, 2] = ((r20 * x + r21 * y) + r22 * z) + t2
+            intensity[i] = raw[i, 3]
+        return n
     j = 0
-    for i in range(raw.shape[0]):
+    for i in range(n):
         x = raw[i, 0]
         y = raw[i, 1]
         z = raw[i, 2]
