@@ -8,7 +8,7 @@ from pyquaternion import Quaternion
 from nusc_flowgt.constants import BoxSource
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import quat_from_yaw, quat_to_rotmat, yaw_from_quat
-from nusc_flowgt.gt import Track, boxes_at_times, center_tangents
+from nusc_flowgt.gt import PackedTracks, Track, boxes_at_times, center_tangents
 
 T0 = 1_533_151_603_547_590  # a nuScenes-like timestamp, microseconds
 HALF_S = 500_000
@@ -178,3 +178,18 @@ def test_options_and_track_checks() -> None:
         Track(tr.times_us, tr.centers, tr.quats[:, :3], tr.sizes)
     with pytest.raises(ValueError, match="at least one"):
         Track(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)))
+
+
+@pytest.mark.parametrize("method", ["linear", "cubic"])
+def test_a_subset_of_packed_tracks_gives_the_boxes_of_packing_that_subset(method: str) -> None:
+    # build-infos packs a scene's tracks once and takes each sample's instances from them: the
+    # longer padding of the whole scene must not change any box.
+    rng = np.random.default_rng(5)
+    tracks = [_random_track(rng, k, 0.5) for k in (1, 2, 7, 3, 12, 5)]
+    rows = np.array([4, 0, 2, 5])
+    query = T0 + rng.integers(-2 * HALF_S, 14 * HALF_S, 9)
+    for outside in ("extrapolate", "hold"):
+        got = PackedTracks.from_tracks(tracks, method).subset(rows).boxes_at(query, method, outside)
+        want = PackedTracks.from_tracks([tracks[i] for i in rows], method).boxes_at(query, method, outside)
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype and np.array_equal(g, w)

@@ -159,6 +159,12 @@ class PackedTracks:
                 tangents[i, :k] = center_tangents(t.times_us, t.centers)
         return cls(times, counts, centers, quats, sizes, tangents)
 
+    def subset(self, rows: NDArrayI64) -> "PackedTracks":
+        """The tracks ``rows`` ``(M',)`` of these, in that order (the same boxes as packing them anew)."""
+        r = np.asarray(rows, dtype=np.intp)
+        return PackedTracks(self.times_us[r], self.counts[r], self.centers[r], self.quats[r], self.sizes[r],
+                            self.tangents[r])
+
     def boxes_at(self, query_us: NDArrayI64, method: str, outside: str
                  ) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayU8]:
         """Boxes of every track at every query time: ``(M, S, 3)``, ``(M, S, 4)``, ``(M, S, 3)``, ``(M, S)`` uint8."""

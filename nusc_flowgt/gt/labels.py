@@ -428,7 +428,7 @@ def _flow_table(motions: NDArrayFloat, motion_valid: NDArrayBool, ref: NDArrayFl
 
 
 def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_times_us: NDArrayInt,
-                      global_T_W: NDArrayFloat, tracks: Sequence[Track], annotated: NDArrayBool,
+                      global_T_W: NDArrayFloat, tracks: Sequence[Track] | PackedTracks, annotated: NDArrayBool,
                       nsweeps: int, config: GTConfig) -> SampleGT:
     """All ground truth of one keyframe sample (DESIGN.md section 3; policies in the module docstring).
 
@@ -438,7 +438,9 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
         sweep_times_us: ``(S,)`` int64 sweep timestamps, index k = k steps back, ``1 <= S <= nsweeps``;
             ``[0]`` is the keyframe's LIDAR_TOP timestamp (= the sample's, so annotated boxes are EXACT).
         global_T_W: ``(4, 4)`` float64, the keyframe LIDAR_TOP frame in global.
-        tracks: ``M`` instances' annotations (global frame), in the order of the instance list.
+        tracks: ``M`` instances' annotations (global frame), in the order of the instance list; or the
+            same already packed with ``config.interp`` (:meth:`PackedTracks.from_tracks`, e.g. once per
+            scene, then :meth:`PackedTracks.subset`).
         annotated: ``(M,)`` bool, annotated at this keyframe.
         nsweeps: ``K``, the build's window length (second axis of the per-instance outputs).
         config: :class:`GTConfig`.
@@ -464,7 +466,7 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
     if g_T_w.shape != (4, 4):
         raise ValueError(f"global_T_W must be (4, 4), got {g_T_w.shape}")
     ann = np.asarray(annotated, dtype=bool).reshape(-1)
-    m = len(tracks)
+    m = tracks.counts.shape[0] if isinstance(tracks, PackedTracks) else len(tracks)
     if ann.shape != (m,):
         raise ValueError(f"annotated must be ({m},), got {ann.shape}")
 
@@ -474,7 +476,7 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
     W_T_O = np.broadcast_to(np.eye(4), (m, k_all, 4, 4)).copy()
     half = np.zeros((m, k_all, 3))
     if m:
-        packed = PackedTracks.from_tracks(tracks, config.interp)
+        packed = tracks if isinstance(tracks, PackedTracks) else PackedTracks.from_tracks(tracks, config.interp)
         c_g, q_g, size, src = packed.boxes_at(times, config.interp, config.outside)
         W_T_g = inv_transform(g_T_w)
         W_T_O[:, :s] = W_T_g @ make_transform(quat_to_rotmat(q_g), c_g)
