@@ -12,7 +12,7 @@ sweeps back from the keyframe (0 = keyframe).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
@@ -218,6 +218,34 @@ def _lidar_chain(nusc: "NuScenes", first_sample_token: str) -> list[dict]:
     return chain
 
 
+def annotation_velocity(ann: dict, by_token: dict[str, dict], sample_time_us: dict[str, int],
+                        max_time_diff: float = 1.5) -> NDArrayF64 | None:
+    """``(3,)`` m/s velocity of an annotation in the global frame, by the devkit's ``box_velocity`` rule,
+    from records already at hand (None if a ``prev`` / ``next`` annotation is not in ``by_token``).
+
+    Centered difference of the ``prev`` and ``next`` annotations (one-sided with only one of them; NaN
+    with neither, or when they are more than ``max_time_diff`` s apart, twice that when centered), in
+    the same float64 operations as ``NuScenes.box_velocity``, so the values are equal.
+
+    Args:
+        ann: a ``sample_annotation`` record. by_token: annotation records by token.
+        sample_time_us: sample timestamps by sample token.
+    """
+    has_prev, has_next = ann["prev"] != "", ann["next"] != ""
+    if not has_prev and not has_next:
+        return np.array([np.nan, np.nan, np.nan])
+    first = by_token.get(ann["prev"]) if has_prev else ann
+    last = by_token.get(ann["next"]) if has_next else ann
+    if first is None or last is None or first["sample_token"] not in sample_time_us \
+            or last["sample_token"] not in sample_time_us:
+        return None
+    pos_diff = np.array(last["translation"]) - np.array(first["translation"])
+    time_diff = 1e-6 * sample_time_us[last["sample_token"]] - 1e-6 * sample_time_us[first["sample_token"]]
+    if time_diff > (2 * max_time_diff if has_prev and has_next else max_time_diff):
+        return np.array([np.nan, np.nan, np.nan])
+    return pos_diff / time_diff
+
+
 def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> ScenePlan:
     """Plan one scene: sweep chain with poses, keyframe windows, annotations and instance tracks.
 
@@ -275,6 +303,12 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
         per_sample_anns.append(anns)
 
     sample_time_of = {s["token"]: int(s["timestamp"]) for s in samples_rec}
+    ann_by_token = {a["token"]: a for anns in inst_anns for a in anns}
+
+    def velocity(a: dict) -> Any:
+        v = annotation_velocity(a, ann_by_token, sample_time_of)
+        return nusc.box_velocity(a["token"]) if v is None else v
+
     tracks = []
     for anns in inst_anns:
         anns = sorted(anns, key=lambda a: sample_time_of[a["sample_token"]])
@@ -310,8 +344,7 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
             attribute=attrs, visibility=vis,
             num_lidar_pts=np.array([a["num_lidar_pts"] for a, _ in anns], dtype=np.int64),
             num_radar_pts=np.array([a.get("num_radar_pts", 0) for a, _ in anns], dtype=np.int64),
-            velocity_global=np.array([nusc.box_velocity(a["token"]) for a, _ in anns],
-                                     dtype=np.float64).reshape(-1, 3),
+            velocity_global=np.array([velocity(a) for a, _ in anns], dtype=np.float64).reshape(-1, 3),
             vanished=np.array(vanished, dtype=np.int64),
         ))
 

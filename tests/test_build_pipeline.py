@@ -15,7 +15,7 @@ from _build_support import SPLITS, VERSION, cached_build
 from nusc_flowgt.build import BuildConfig, compute_sample_arrays
 from nusc_flowgt.constants import CATEGORY_TO_DETECTION, BoxSource, Segment
 from nusc_flowgt.io import BuildReader
-from nusc_flowgt.plan import make_plans, sweep_window, vanished_instances
+from nusc_flowgt.plan import annotation_velocity, make_plans, sweep_window, vanished_instances
 from nusc_flowgt.schema import infos_arrow_schema, load_schema, shard_arrays, validate_build
 
 
@@ -251,3 +251,25 @@ def test_no_absolute_paths_anywhere_in_the_build(build: Path, synthetic_mini: Pa
     assert strings
     bad = [s for s in strings if s.startswith("/") or any(r in s for r in roots)]
     assert bad == []
+
+
+def test_plan_velocities_equal_the_devkits_box_velocity_bit_for_bit(nusc: Any) -> None:
+    # The plan computes velocities from the annotations it fetched (no devkit call per annotation);
+    # the values must be the devkit's own, NaN where the devkit gives NaN.
+    plans = make_plans(nusc, 10)
+    checked = nan = 0
+    for plan in plans:
+        for s in plan.samples:
+            for tok, v in zip(s.ann_tokens, s.velocity_global):
+                want = nusc.box_velocity(tok)
+                assert np.array_equal(v, want, equal_nan=True), tok
+                checked += 1
+                nan += int(np.isnan(want).any())
+    assert checked > 500 and 0 < nan < checked
+    # one-sided and too-far cases on hand-made records
+    a = {"token": "a", "prev": "", "next": "b", "sample_token": "s0", "translation": [0.0, 0.0, 0.0]}
+    b = {"token": "b", "prev": "a", "next": "", "sample_token": "s1", "translation": [3.0, -1.0, 0.5]}
+    times = {"s0": 1_000_000, "s1": 1_500_000}
+    np.testing.assert_array_equal(annotation_velocity(a, {"b": b}, times), [6.0, -2.0, 1.0])
+    assert np.isnan(annotation_velocity(a, {"b": b}, {"s0": 0, "s1": 2_000_000})).all()   # 2 s > 1.5 s
+    assert annotation_velocity(a, {}, times) is None                                        # next not at hand
