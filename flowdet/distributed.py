@@ -150,8 +150,14 @@ def init_from_env(device: str = "cpu") -> DistContext:
 
 
 def shutdown() -> None:
-    """Leave the process group (if any)."""
+    """Leave the process group (if any), after every rank has got here.
+
+    The barrier keeps a rank that finished early (rank 0 still writes the run folder) from tearing
+    down its connections while another still uses them: gloo then aborts the process ("terminate
+    called without an active exception") instead of exiting cleanly.
+    """
     if dist.is_available() and dist.is_initialized():
+        dist.barrier()
         dist.destroy_process_group()
 
 
