@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import struct
 import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -29,8 +30,6 @@ from nusc_flowgt.sample import Sample
 from nusc_flowgt.schema import (MANIFEST_NAME, SCHEMA_VERSION, SHARD_FORMAT, array_shape, new_digest,
                                 shard_arrays)
 
-#: Fixed timestamp of every zip entry (the zip format's epoch), so shards carry no build time.
-_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
 def read_pcd_bin(path: Path | str) -> NDArrayF32:
@@ -123,9 +122,8 @@ _WRITEBACK_BYTES: Final[int] = 8 << 20
 class _HashingWriter:
     """A forward-only binary file that hashes what it writes and has the OS write it out behind it.
 
-    It has no ``seek``, so :class:`zipfile.ZipFile` never goes back to patch a local header (it
-    writes a data descriptor after each entry instead): the digest (:data:`~nusc_flowgt.schema.DIGEST`)
-    of the bytes written is the file's, with no second read. Every :data:`_WRITEBACK_BYTES` the written range is
+    Written front to back (:class:`_StoredZip` never seeks), so the digest
+    (:data:`~nusc_flowgt.schema.DIGEST`) of the bytes written is the file's, with no second read. Every :data:`_WRITEBACK_BYTES` the written range is
     handed to the OS (``POSIX_FADV_DONTNEED``: start writing it back now and keep it out of the
     page cache), so the final ``fsync`` waits for the last few MB rather than the whole shard.
     """
@@ -157,6 +155,67 @@ class _HashingWriter:
         self._f.flush()
 
 
+try:  # CRC-32 of the zip entries: ISA-L's SIMD implementation (about 7x zlib's), the same values
+    from isal.isal_zlib import crc32 as _crc32
+except ImportError:  # pragma: no cover - isal is a dependency; zlib gives the same numbers, slower
+    from zlib import crc32 as _crc32
+
+#: Past these, a zip needs zip64 records: entries in the directory, and 32-bit sizes and offsets.
+_ZIP64_ENTRIES: Final[int] = 0xFFFF
+_ZIP64_LIMIT: Final[int] = 0xFFFFFFFF
+#: MS-DOS date and time fields of every entry: 1980-01-01 00:00:00 (the format's epoch).
+_DOS_DATE, _DOS_TIME = (1 << 5) | 1, 0
+
+
+class _StoredZip:
+    """A zip archive of STORED (uncompressed) entries, written front to back into a forward-only file.
+
+    Each entry's bytes are at hand when it is written, so its local header carries its CRC-32 and
+    size (no data descriptor); the central directory follows at :meth:`close`, with zip64 records
+    where an offset, a size or the number of entries needs them. Every entry has the same date
+    (1980-01-01) and Unix mode 0644, so the archive's bytes depend only on the names and contents.
+    Any zip reader opens it (zarr's ``ZipStore`` through :mod:`zipfile`, ``unzip``).
+    """
+
+    def __init__(self, f: Any) -> None:
+        self._f = f
+        self._dir: list[tuple[bytes, int, int, int, int]] = []   # name, flags, crc, size, offset
+
+    def put(self, name: str, data: Any) -> None:
+        """Append entry ``name`` (a relative path) with bytes ``data``."""
+        raw = name.encode("utf-8")
+        flags = 0 if name.isascii() else 0x800                   # bit 11: the name is UTF-8
+        size = memoryview(data).nbytes
+        if size >= _ZIP64_LIMIT:
+            raise ValueError(f"zip entry {name} has {size} bytes; entries must stay under 4 GiB")
+        crc = _crc32(data)
+        offset = self._f.tell()
+        self._f.write(struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, flags, 0, _DOS_TIME, _DOS_DATE, crc, size, size,
+                                  len(raw), 0) + raw)
+        self._f.write(data)
+        self._dir.append((raw, flags, crc, size, offset))
+
+    def close(self) -> None:
+        """Write the central directory and the end records (the file stays open)."""
+        start = self._f.tell()
+        for raw, flags, crc, size, offset in self._dir:
+            extra, version = b"", 20
+            if offset >= _ZIP64_LIMIT:                           # zip64 extra field: the 64-bit offset
+                extra, version, offset = struct.pack("<HHQ", 1, 8, offset), 45, 0xFFFFFFFF
+            self._f.write(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, (3 << 8) | version, version, flags, 0,
+                                      _DOS_TIME, _DOS_DATE, crc, size, size, len(raw), len(extra), 0, 0, 0,
+                                      0o644 << 16, offset) + raw + extra)
+        end = self._f.tell()
+        count, size = len(self._dir), end - start
+        if count >= _ZIP64_ENTRIES or start >= _ZIP64_LIMIT or size >= _ZIP64_LIMIT:
+            # zip64 end record and its locator; the classic end record then holds the "see zip64" values
+            self._f.write(struct.pack("<IQHHIIQQQQ", 0x06064B50, 44, (3 << 8) | 45, 45, 0, 0, count, count, size,
+                                      start))
+            self._f.write(struct.pack("<IIQI", 0x07064B50, 0, end, 1))
+            count, size, start = 0xFFFF, 0xFFFFFFFF, 0xFFFFFFFF
+        self._f.write(struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, count, count, size, start, 0))
+
+
 #: zarr's metadata documents of a set of arrays (everything but the length of axis 0), per process:
 #: zarr takes about 1 ms per array to make them; for other lengths the document is the same but
 #: for its ``shape``, and it is serialised as zarr serialises it (``json.dumps`` with zarr's indent).
@@ -168,16 +227,15 @@ class _ZipZarr:
 
     Chunks are encoded here (C order, little endian, Blosc) and written as they are produced;
     array and group metadata are generated by zarr itself (into a memory store) and written last.
-    Entries are ZIP_STORED with a fixed date, in write order (each followed by a data descriptor),
-    so the bytes depend only on the content; their digest is computed as they are written.
+    Entries are STORED in write order (:class:`_StoredZip`), so the bytes depend only on the
+    content; their digest is computed as they are written.
     """
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self._raw = open(path, "wb")
         self._hashed = _HashingWriter(self._raw)
-        self.zf = zipfile.ZipFile(self._hashed, "w", compression=zipfile.ZIP_STORED,  # type: ignore[arg-type]
-                                  allowZip64=True)
+        self.zf = _StoredZip(self._hashed)
 
     @property
     def digest(self) -> str:
@@ -186,11 +244,7 @@ class _ZipZarr:
         return self._hashed.digest.hexdigest()
 
     def put(self, key: str, data: bytes) -> None:
-        info = zipfile.ZipInfo(key, date_time=_ZIP_DATE)
-        info.compress_type = zipfile.ZIP_STORED
-        info.create_system = 3
-        info.external_attr = 0o644 << 16
-        self.zf.writestr(info, data)
+        self.zf.put(key, data)
 
     def put_metadata(self, arrays: dict[str, tuple[tuple[int, ...], tuple[int, ...], str, Any, Any]],
                      attributes: dict[str, Any]) -> None:
@@ -224,10 +278,7 @@ class _ZipZarr:
         self._raw.close()
 
     def abort(self) -> None:
-        try:
-            self.zf.close()
-        finally:
-            self._raw.close()
+        self._raw.close()
 
 
 class _ChunkStream:
@@ -514,7 +565,7 @@ _FAST_CODECS: Final[tuple[str, ...]] = ("bytes", "blosc")
 
 class ShardFile:
     """Rows of a shard's arrays, read straight from the zip: the chunk entries are located once, CRC-checked
-    and Blosc-decoded here, without zarr's per-read machinery (about 10x faster for one sample).
+    and Blosc-decoded here, without zarr's per-read machinery (about 4x faster for one sample).
 
     Only the layout :class:`ShardWriter` writes is decoded here (Zarr v3, C order, chunked along axis 0
     only, ``bytes`` little-endian + ``blosc`` codecs, default ``c/`` chunk keys, STORED zip entries);
@@ -539,6 +590,7 @@ class ShardFile:
         except BaseException:
             self._f.close()
             raise
+        self._starts: dict[str, int] = {}
         self._meta: dict[str, tuple[tuple[int, ...], int, np.dtype, Any]] = {}
         self._last: dict[str, tuple[int, np.ndarray]] = {}
         self._attrs: dict[str, Any] | None = None
@@ -560,11 +612,25 @@ class ShardFile:
         return reader
 
     def _bytes(self, key: str) -> bytes | None:
+        """The bytes of entry ``key`` (None if there is none), checked against its CRC-32."""
         info = self._entries.get(key)
         if info is None:
             return None
-        with self._zip.open(info) as f:  # checks the entry's CRC-32
-            return f.read()
+        start = self._starts.get(key)
+        if start is None:                        # the data follow the local header and its name / extra
+            self._f.seek(info.header_offset)
+            header = self._f.read(30)
+            if len(header) != 30 or header[:4] != b"PK\x03\x04":
+                raise FlowGTError(f"{self.path}: entry {key} has no local header: the file is corrupted; "
+                                  "run `flowgt validate` on the build")
+            name_len, extra_len = struct.unpack("<HH", header[26:30])
+            start = self._starts[key] = info.header_offset + 30 + name_len + extra_len
+        self._f.seek(start)
+        data = self._f.read(info.file_size)
+        if len(data) != info.file_size or _crc32(data) != info.CRC:
+            raise FlowGTError(f"{self.path}: entry {key} fails its CRC-32 check: the file is corrupted; "
+                              "run `flowgt validate` on the build and rebuild what it names")
+        return data
 
     @property
     def attrs(self) -> dict[str, Any]:

@@ -143,3 +143,63 @@ def test_bad_shapes_are_rejected(tmp_path: Path) -> None:
         w.add_sample("t", pts, inst, np.array([9]), np.zeros(1, np.float32), 0)
     w.abort()
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("zip64", [False, True])
+def test_stored_zip_reads_back_with_zipfile_and_unzip_also_with_zip64_records(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, zip64: bool) -> None:
+    import io as pyio
+    import shutil
+    import subprocess
+    import zipfile
+    import zlib
+
+    import nusc_flowgt.io as nio
+
+    if zip64:  # lower the thresholds so that offsets, the directory and the entry count all need zip64
+        monkeypatch.setattr(nio, "_ZIP64_LIMIT", 200)
+        monkeypatch.setattr(nio, "_ZIP64_ENTRIES", 3)
+    rng = np.random.default_rng(1)
+    entries = {f"a/c/{i}": rng.bytes(int(rng.integers(0, 150))) for i in range(6)}
+    entries["zarr.json"] = b"{}"
+    entries["é/名"] = b"utf-8 name"
+    buf = pyio.BytesIO()
+    z = nio._StoredZip(buf)
+    for k, v in entries.items():
+        z.put(k, v)
+    z.close()
+    path = tmp_path / "t.zip"
+    path.write_bytes(buf.getvalue())
+    with zipfile.ZipFile(path) as zf:
+        assert zf.testzip() is None                               # every CRC-32 checks out
+        assert zf.namelist() == list(entries)
+        for info in zf.infolist():
+            assert zf.read(info) == entries[info.filename] and info.CRC == zlib.crc32(entries[info.filename])
+            assert info.date_time == (1980, 1, 1, 0, 0, 0) and info.compress_type == zipfile.ZIP_STORED
+    if shutil.which("unzip"):
+        assert subprocess.run(["unzip", "-tq", str(path)], capture_output=True).returncode == 0
+
+
+def test_shard_file_reports_a_corrupted_chunk(tmp_path: Path) -> None:
+    from nusc_flowgt.errors import FlowGTError
+
+    rng = np.random.default_rng(3)
+    path = tmp_path / "s.zarr.zip"
+    w = ShardWriter(path, K, ShardCodec(point_chunk=64), {"scene_name": "s"})
+    pts, inst = _sample(rng, 200, 2)
+    w.add_sample("t", pts, inst, np.array([200]), np.zeros(1, np.float32), 0)
+    w.finish()
+    f = ShardFile.open(path)
+    np.testing.assert_array_equal(f.rows("xyz", 0, 200), pts["xyz"])
+    f.close()
+    raw = bytearray(path.read_bytes())
+    import zipfile
+
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo("xyz/c/1/0")
+    raw[info.header_offset + 30 + len(info.filename) + 20] ^= 0xFF   # one byte inside a chunk's data
+    path.write_bytes(bytes(raw))
+    f = ShardFile.open(path)
+    with pytest.raises(FlowGTError, match=r"xyz/c/1/0 fails its CRC-32 check.*flowgt validate"):
+        f.rows("xyz", 0, 200)
+    f.close()
