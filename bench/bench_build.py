@@ -48,6 +48,7 @@ sys.path.insert(0, str(ROOT))
 
 from _devkit_reference import devkit_labels  # noqa: E402  (bench/ is on sys.path when run as a script)
 from nusc_flowgt.build import BuildConfig, BuildProgress, build_infos  # noqa: E402
+from nusc_flowgt.io import advise_files  # noqa: E402
 
 TRAINVAL_SAMPLES = 34_149
 VERSION = "v1.0-mini"
@@ -55,18 +56,8 @@ VERSION = "v1.0-mini"
 
 def drop_cache(paths: list[Path]) -> None:
     """Evict files from the page cache (our own bench files only) so the next read comes from disk."""
-    for p in paths:
-        try:
-            fd = os.open(p, os.O_RDONLY)
-        except OSError:
-            continue
-        try:
-            os.fdatasync(fd)
-            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
-        except OSError:
-            pass
-        finally:
-            os.close(fd)
+    if hasattr(os, "POSIX_FADV_DONTNEED"):
+        advise_files(paths, os.POSIX_FADV_DONTNEED, datasync=True)
 
 
 def input_files(dataroot: Path) -> list[Path]:

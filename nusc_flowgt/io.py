@@ -37,9 +37,9 @@ def read_pcd_bin(path: Path | str) -> NDArrayF32:
     return np.fromfile(path, dtype=np.float32).reshape(-1, PCD_BIN_FIELDS)
 
 
-def prefetch(paths: list[Path]) -> None:
-    """Ask the OS to start reading files into the page cache now (``POSIX_FADV_WILLNEED``), so that
-    reading them later does not wait for the disk; a no-op where unsupported or on any error."""
+def advise_files(paths: list[Path], advice: int, datasync: bool = False) -> None:
+    """``posix_fadvise(advice)`` on whole files (after ``fdatasync`` with ``datasync``); a no-op where
+    unsupported, and files that cannot be opened or advised are skipped."""
     if not hasattr(os, "posix_fadvise"):
         return
     for p in paths:
@@ -48,11 +48,20 @@ def prefetch(paths: list[Path]) -> None:
         except OSError:
             continue
         try:
-            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
+            if datasync:
+                os.fdatasync(fd)
+            os.posix_fadvise(fd, 0, 0, advice)
         except OSError:
             pass
         finally:
             os.close(fd)
+
+
+def prefetch(paths: list[Path]) -> None:
+    """Ask the OS to start reading files into the page cache now (``POSIX_FADV_WILLNEED``), so that
+    reading them later does not wait for the disk."""
+    if hasattr(os, "POSIX_FADV_WILLNEED"):
+        advise_files(paths, os.POSIX_FADV_WILLNEED)
 
 
 def time_lag_seconds(t_keyframe_us: int, t_sweeps_us: NDArrayInt) -> NDArrayF32:
@@ -858,4 +867,4 @@ class BuildReader:
 
 
 __all__ = ["BuildReader", "ShardFile", "ShardWriter", "ShardCodec", "read_pcd_bin", "time_lag_seconds", "open_shard",
-           "read_shard_index", "prefetch", "write_atomic", "write_parquet_atomic", "remove_path", "fsync_dir"]
+           "read_shard_index", "advise_files", "prefetch", "write_atomic", "write_parquet_atomic", "remove_path", "fsync_dir"]
