@@ -39,7 +39,7 @@ import shutil  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
+from typing import Any, NamedTuple  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -131,8 +131,18 @@ def gt_math_seconds(nusc: Any, dataroot: Path) -> float:
     return total
 
 
-def timed_build(dataroot: Path, out: Path, workers: int) -> tuple[float, float, float, dict[str, Any]]:
-    """(wall seconds after the table load, CPU seconds after it, table-load seconds, manifest)."""
+class BuildRun(NamedTuple):
+    """One timed build-infos run."""
+
+    wall: float          # seconds after the table load
+    cpu: float           # CPU seconds after the table load
+    tables: float        # table-load seconds
+    manifest: dict[str, Any]
+    first_sample: float  # seconds from the table load to the first finished sample (worker start-up)
+
+
+def timed_build(dataroot: Path, out: Path, workers: int) -> BuildRun:
+    """Run build-infos into ``out`` (removed first) after dropping the inputs from the page cache."""
     shutil.rmtree(out, ignore_errors=True)
     marks: dict[str, float] = {}
 
@@ -147,8 +157,8 @@ def timed_build(dataroot: Path, out: Path, workers: int) -> tuple[float, float, 
     t0 = time.perf_counter()
     manifest = build_infos(dataroot, VERSION, out, BuildConfig(), workers=workers, progress=progress)
     t1, c1 = time.perf_counter(), cpu_seconds()
-    manifest["_first_sample_s"] = marks.get("first_sample", t1) - marks["tables_done"]  # bench-only field
-    return t1 - marks["tables_done"], c1 - marks["tables_cpu"], marks["tables_done"] - t0, manifest
+    return BuildRun(wall=t1 - marks["tables_done"], cpu=c1 - marks["tables_cpu"], tables=marks["tables_done"] - t0,
+                    manifest=manifest, first_sample=marks.get("first_sample", t1) - marks["tables_done"])
 
 
 def main() -> None:
@@ -216,22 +226,22 @@ def main() -> None:
         shutil.rmtree(floor_dir, ignore_errors=True)
         drop_cache(files)
         floor_runs.append(io_floor(data, work / "build-w1", floor_dir))
-    t_build, c_build = float(np.median([r[0] for r in runs])), float(np.median([r[1] for r in runs]))
-    t_build_tables, manifest = runs[-1][2], runs[-1][3]
+    t_build, c_build = float(np.median([r.wall for r in runs])), float(np.median([r.cpu for r in runs]))
+    t_build_tables, manifest = runs[-1].tables, runs[-1].manifest
     t_ref, c_ref = float(np.median([r[0] for r in ref_runs])), float(np.median([r[1] for r in ref_runs]))
     t_floor, c_floor = float(np.median([r[0] for r in floor_runs])), float(np.median([r[1] for r in floor_runs]))
     n = manifest["counts"]["samples"]
     nr = len(ref_tokens)
     # per-round ratios: (reference per sample) / (build per sample), (build) / (floor); wall and CPU
-    speed_wall = float(np.median([(rr[0] / nr) / (br[0] / n) for br, rr in zip(runs, ref_runs)]))
-    speed_cpu = float(np.median([(rr[1] / nr) / (br[1] / n) for br, rr in zip(runs, ref_runs)]))
-    floor_wall = float(np.median([br[0] / fr[0] for br, fr in zip(runs, floor_runs)]))
-    floor_cpu = float(np.median([br[1] / fr[1] for br, fr in zip(runs, floor_runs)]))
+    speed_wall = float(np.median([(rr[0] / nr) / (br.wall / n) for br, rr in zip(runs, ref_runs)]))
+    speed_cpu = float(np.median([(rr[1] / nr) / (br.cpu / n) for br, rr in zip(runs, ref_runs)]))
+    floor_wall = float(np.median([br.wall / fr[0] for br, fr in zip(runs, floor_runs)]))
+    floor_cpu = float(np.median([br.cpu / fr[1] for br, fr in zip(runs, floor_runs)]))
     rss_main_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
     # 4. build-infos on 2 worker processes, once
-    t_build2, _, _, manifest2 = timed_build(data, work / "build-w2", workers=2)
-    first1, first2 = manifest["_first_sample_s"], manifest2["_first_sample_s"]
+    run2 = timed_build(data, work / "build-w2", workers=2)
+    t_build2, first1, first2 = run2.wall, runs[-1].first_sample, run2.first_sample
     rss_child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
 
     # 5. the GT math alone (nusc_flowgt.gt.compute_sample_gt) on the same samples, for the breakdown

@@ -132,8 +132,8 @@ class _HashingWriter:
     """A forward-only binary file that hashes what it writes and has the OS write it out behind it.
 
     Written front to back (:class:`_StoredZip` never seeks), so the digest
-    (:data:`~nusc_flowgt.schema.DIGEST`) of the bytes written is the file's, with no second read. Every :data:`_WRITEBACK_BYTES` the written range is
-    handed to the OS (``POSIX_FADV_DONTNEED``: start writing it back now and keep it out of the
+    (:data:`~nusc_flowgt.schema.DIGEST`) of the bytes written is the file's, with no second read.
+    Every :data:`_WRITEBACK_BYTES` the written range is handed to the OS (``POSIX_FADV_DONTNEED``: start writing it back now and keep it out of the
     page cache), so the final ``fsync`` waits for the last few MB rather than the whole shard.
     """
 
