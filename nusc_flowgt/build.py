@@ -20,6 +20,7 @@ Output bytes depend only on the inputs and the config (not on the executor, work
 from __future__ import annotations
 
 import dataclasses
+import gc
 import hashlib
 import json
 import os
@@ -517,6 +518,9 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
     if progress:
         progress(BuildProgress("tables", 1, 1))
     plans = make_plans(nusc, config.nsweeps, want_splits)
+    # The devkit's NuScenes and its explorer refer to each other: break the cycle so that the tables
+    # (GBs for v1.0-trainval) are freed now, not whenever a full garbage collection gets to them.
+    nusc.explorer = None
     del nusc
     if progress:
         progress(BuildProgress("plan", len(plans), len(plans)))
@@ -595,8 +599,14 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
 
     # One task per scene; a dead local worker fails the build with BrokenProcessPool (Ray retries a
     # task whose worker or node died); finished shards are kept for --resume either way.
-    run_tasks(build_scene, [(job,) for job in jobs], lambda _i, res: record(res), ex, on_event=on_sample,
-              preload=("nusc_flowgt.build",))
+    # Objects alive now (the plans, and whatever the caller holds, e.g. its own NuScenes) live through
+    # the build: freeze them so the garbage collector does not walk them again and again meanwhile.
+    gc.freeze()
+    try:
+        run_tasks(build_scene, [(job,) for job in jobs], lambda _i, res: record(res), ex, on_event=on_sample,
+                  preload=("nusc_flowgt.build",))
+    finally:
+        gc.unfreeze()
 
     # Infos, then the manifest (written last: its presence marks a finished build).
     rows_by_split: dict[str, list[dict[str, Any]]] = {s: [] for s in want_splits}

@@ -77,12 +77,13 @@ def member_boxes(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid
                  box_id: NDArrayI32, out: NDArrayI32) -> None:
     """Membership of each point in the boxes of a BEV grid (``_BoxGrid`` of :mod:`~nusc_flowgt.gt.labels`).
 
-    Per point ``i``, pass 1 (:func:`_cell_entries`) finds its cell, pass 2 (:func:`_box_of`) tests the
+    Per point ``i``, in one pass, :func:`_cell_of` finds its cell and :func:`_box_of` tests the
     cell's candidate boxes:
 
-    * cell ``ix = floor(max(min((x - x0) / cell, nx + 1), 0))`` in float64 (the division is
-      skipped when ``cell == 1``; NaN -> ``nx + 1``), same for ``y``; key
-      ``group_offset[grp[i]] + ix * (ny + 2) + iy``;
+    * cell ``ix = floor(max(min((x - x0) * (1 / cell), nx + 1), 0))`` in float64 (NaN -> ``nx + 1``),
+      same for ``y``; key ``group_offset[grp[i]] + ix * (ny + 2) + iy``. The product by the
+      reciprocal is within 2 float64 units of the quotient, far inside the grid's padding, so it
+      finds the same candidates;
     * ``v = cell_box[key]``: -1 no candidate; ``b >= 0`` the one candidate box; ``-2 - j`` the
       candidates ``multi_box[multi_start[j] : multi_start[j + 1]]`` (ascending box);
     * a candidate ``b`` holds the point when ``s = min_a (he_a - |l_a|) >= 0`` in float64 with
@@ -103,9 +104,10 @@ def member_boxes(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid
         box_id: ``(B,)`` int32 what to write for box ``b``.
         out: ``(N,)`` int32, written: ``box_id[b]`` of the point's box, -1 for none.
     """
-    _cell_entries(pts, grp, grid, ny, group_offset, cell_box, out)
+    nyb, x0, y0, inv, lastx, lasty = _grid_consts(grid, ny)
     for i in range(pts.shape[0]):
-        b = _box_of(pts, i, out[i], multi_start, multi_box, box, margin, tie)
+        v = _cell_of(pts, i, grp, x0, y0, inv, lastx, lasty, nyb, group_offset, cell_box)
+        b = _box_of(pts, i, v, multi_start, multi_box, box, margin, tie)
         out[i] = box_id[b] if b >= 0 else -1
 
 
@@ -116,8 +118,9 @@ def member_labels(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], gri
                   box_id: NDArrayI32, instance_of: NDArrayI32, segment_of: npt.NDArray[np.uint8],
                   table: npt.NDArray[np.float32], motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32,
                   segment: npt.NDArray[np.uint8], flow: npt.NDArray[np.float32], flow_valid: npt.NDArray[np.bool_],
-                  box_points: npt.NDArray[np.int64], scratch: NDArrayI32) -> None:
-    """:func:`member_boxes`, then the labels of every point from its box (:func:`_label_into`).
+                  box_points: npt.NDArray[np.int64]) -> None:
+    """:func:`member_boxes`, then the labels of every point from its box (:func:`_label_into`), in the
+    same pass (each point's coordinates are read once).
 
     Args:
         pts .. box_id: as :func:`member_boxes`; ``box_id[b]`` is the flat ``m * K + k`` of box ``b``.
@@ -125,37 +128,32 @@ def member_labels(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], gri
             table. motion_valid: ``(MK,)`` bool.
         instance: ``(N,)`` int32, segment: ``(N,)`` uint8, flow: ``(N, 3)`` float32, flow_valid:
             ``(N,)`` bool, written. box_points: ``(MK,)`` int64, incremented.
-        scratch: ``(N,)`` int32, overwritten (the cell entries).
     """
-    _cell_entries(pts, grp, grid, ny, group_offset, cell_box, scratch)
+    nyb, x0, y0, inv, lastx, lasty = _grid_consts(grid, ny)
     for i in range(pts.shape[0]):
-        b = _box_of(pts, i, scratch[i], multi_start, multi_box, box, margin, tie)
+        v = _cell_of(pts, i, grp, x0, y0, inv, lastx, lasty, nyb, group_offset, cell_box)
+        b = _box_of(pts, i, v, multi_start, multi_box, box, margin, tie)
         _label_into(pts, i, box_id[b] if b >= 0 else -1, instance_of, segment_of, table, motion_valid, instance,
                     segment, flow, flow_valid, box_points)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _grid_consts(grid: npt.NDArray[np.float64], ny: int) -> tuple[int, float, float, float, float, float]:
+    """``ny + 2``, ``x0``, ``y0``, ``1 / cell``, ``nx + 1``, ``ny + 1`` of a :func:`member_boxes` grid."""
+    return ny + 2, grid[0], grid[1], 1.0 / grid[2], grid[3], grid[4]
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _cell_entries(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64],
-                  ny: int, group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32, out: NDArrayI32) -> None:
-    """Pass 1 of :func:`member_boxes`: ``out[i] = cell_box[key of point i]``."""
-    nyb = ny + 2
-    x0 = grid[0]
-    y0 = grid[1]
-    cell = grid[2]
-    unit = cell == 1
-    lastx = grid[3]
-    lasty = grid[4]
-    for i in range(pts.shape[0]):
-        fx = np.float64(pts[i, 0]) - x0
-        fy = np.float64(pts[i, 1]) - y0
-        if not unit:
-            fx /= cell
-            fy /= cell
-        fx = fx if fx <= lastx else lastx    # noqa: FURB136 - not min(): NaN -> last
-        fx = fx if fx >= 0.0 else 0.0        # noqa: FURB136
-        fy = fy if fy <= lasty else lasty    # noqa: FURB136
-        fy = fy if fy >= 0.0 else 0.0        # noqa: FURB136
-        out[i] = cell_box[group_offset[grp[i]] + int(fx) * nyb + int(fy)]
+def _cell_of(pts: npt.NDArray[np.floating], i: int, grp: npt.NDArray[np.uint8], x0: float, y0: float, inv: float,
+             lastx: float, lasty: float, nyb: int, group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32) -> int:
+    """``cell_box[key of point i]`` (:func:`member_boxes`)."""
+    fx = (np.float64(pts[i, 0]) - x0) * inv
+    fy = (np.float64(pts[i, 1]) - y0) * inv
+    fx = fx if fx <= lastx else lastx    # noqa: FURB136 - not min(): NaN -> last
+    fx = fx if fx >= 0.0 else 0.0        # noqa: FURB136
+    fy = fy if fy <= lasty else lasty    # noqa: FURB136
+    fy = fy if fy >= 0.0 else 0.0        # noqa: FURB136
+    return cell_box[group_offset[grp[i]] + int(fx) * nyb + int(fy)]
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")

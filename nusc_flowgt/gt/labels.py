@@ -519,8 +519,7 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
         segment_of = np.repeat(np.where(dynamic, Segment.DYNAMIC_FG, Segment.STATIC_FG).astype(np.uint8), k_all)
         table, mv = _flow_table(motions, motion_valid, W_T_O[..., :3, 3])
         _kernels.member_labels(kpts, grp, *grid.kernel_args(), box_id, instance_of,
-                               segment_of, table, mv, instance, segment, flow, flow_valid, box_points,
-                               np.empty(n, dtype=np.int32))
+                               segment_of, table, mv, instance, segment, flow, flow_valid, box_points)
 
     return SampleGT(
         instance=instance, segment=segment, flow=flow, flow_valid=flow_valid,
