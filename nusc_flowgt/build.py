@@ -235,18 +235,22 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
     ``packed``: all of ``plan.tracks`` packed with ``config.gt.interp`` (once per scene), or None.
     """
     W_T_sweep = plan.W_T_sweep(sample)
-    raws = [read_pcd_bin(dataroot / rel) for rel in plan.window_files(sample)]
-    total = int(sum(r.shape[0] for r in raws))
+    paths = [dataroot / rel for rel in plan.window_files(sample)]
+    rows = [os.stat(path).st_size // PCD_BIN_POINT_BYTES for path in paths]
+    total = int(sum(rows))
     xyz = np.empty((total, 3), np.float32)
     intensity = np.empty(total, np.float32)
     counts = []
     start = 0
-    for raw, t in zip(raws, W_T_sweep):
+    for path, n_rows, t in zip(paths, rows, W_T_sweep):
+        # Each sweep is moved to W right after it is read, while its rows are still in the CPU cache.
+        raw = read_pcd_bin(path)
+        if raw.shape[0] != n_rows:
+            raise FlowGTError(f"{path} changed size while the build was reading it; rerun with --resume")
         kept = sweep_to_W(raw, t[:3, :3].astype(np.float32), t[:3, 3].astype(np.float32),
                           bool(np.array_equal(t, np.eye(4))), xyz[start:], intensity[start:])
         counts.append(kept)
         start += kept
-    del raws
     dropped = total - start
     if dropped:  # rows with a NaN / inf x, y, z or intensity were dropped (the ring column is unused)
         xyz, intensity = xyz[:start], intensity[:start]
