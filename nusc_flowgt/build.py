@@ -36,7 +36,7 @@ from nusc_flowgt import __version__
 from nusc_flowgt.constants import PCD_BIN_POINT_BYTES
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.executor import ExecutorConfig, emit, run_tasks
-from nusc_flowgt.gt import GTConfig, PackedTracks, compute_sample_gt
+from nusc_flowgt.gt import GTConfig, PackedTracks, SweepBoxes, compute_sample_gt
 from nusc_flowgt.gt._kernels import sweep_to_W
 from nusc_flowgt.io import (ShardCodec, ShardWriter, prefetch, read_pcd_bin, read_shard_index, remove_path,
                             time_lag_seconds, write_atomic, write_parquet_atomic)
@@ -227,12 +227,13 @@ class SampleArrays:
 
 
 def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, config: BuildConfig,
-                          packed: PackedTracks | None = None) -> SampleArrays:
+                          scene_boxes: SweepBoxes | None = None) -> SampleArrays:
     """Load a sample's window, drop non-finite points, move every sweep to W and compute its GT.
 
     Points are ordered sweep 0 (keyframe) first, each sweep in file order. The GT is computed on the
     float32 coordinates that are stored, so flows and memberships refer to exactly those points.
-    ``packed``: all of ``plan.tracks`` packed with ``config.gt.interp`` (once per scene), or None.
+    ``scene_boxes``: the boxes of all of ``plan.tracks`` at every sweep of the scene
+    (:func:`scene_sweep_boxes`, once per scene), or None to interpolate them here.
     """
     W_T_sweep = plan.W_T_sweep(sample)
     paths = [dataroot / rel for rel in plan.window_files(sample)]
@@ -261,7 +262,7 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
                           f"instance index holds ({MAX_INSTANCES_PER_SAMPLE})")
     annotated = sample.annotated
     sweep_times = plan.sweep_times_of(sample)
-    tracks = packed.subset(inst) if packed is not None else [plan.tracks[i] for i in inst]
+    tracks = scene_boxes.take(inst, sample.window) if scene_boxes is not None else [plan.tracks[i] for i in inst]
     gt = compute_sample_gt(xyz, sweep_index, sweep_times, plan.global_T_W(sample), tracks, annotated,
                            plan.nsweeps, config.gt)
     num_points = gt.num_points
@@ -276,6 +277,15 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
         sweep_time_lag=time_lag_seconds(sample.timestamp, sweep_times),
         num_dropped_points=dropped,
     )
+
+
+def scene_sweep_boxes(plan: ScenePlan, config: GTConfig) -> SweepBoxes | None:
+    """Boxes ``(I, C)`` of every instance of the scene at every sweep of its chain (global frame), with
+    the configured interpolator and outside policy; None for a scene without instances."""
+    if not plan.tracks:
+        return None
+    packed = PackedTracks.from_tracks(plan.tracks, config.interp)
+    return packed.boxes_at(plan.sweep_times, config.interp, config.outside)
 
 
 @dataclass
@@ -319,11 +329,11 @@ def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -
     threads = blosc.set_nthreads(1)  # one core per worker (the chunk bytes do not depend on it)
     try:
         todo = [s for s in plan.samples if s.token not in skip]
-        packed = PackedTracks.from_tracks(plan.tracks, config.gt.interp) if plan.tracks else None
+        boxes = scene_sweep_boxes(plan, config.gt)
         for i, sample in enumerate(todo):
             if i + 1 < len(todo):  # the disk reads the next window while this one is computed
                 prefetch([dataroot / rel for rel in plan.window_files(todo[i + 1])])
-            arrs = compute_sample_arrays(dataroot, plan, sample, config, packed)
+            arrs = compute_sample_arrays(dataroot, plan, sample, config, boxes)
             writer.add_sample(sample.token, arrs.points, arrs.instances, arrs.sweep_num_points,
                               arrs.sweep_time_lag, arrs.num_dropped_points)
             n += 1

@@ -193,3 +193,27 @@ def test_a_subset_of_packed_tracks_gives_the_boxes_of_packing_that_subset(method
         want = PackedTracks.from_tracks([tracks[i] for i in rows], method).boxes_at(query, method, outside)
         for g, w in zip(got, want):
             assert g.dtype == w.dtype and np.array_equal(g, w)
+
+
+@pytest.mark.parametrize("method", ["linear", "cubic"])
+def test_boxes_taken_from_a_whole_scene_equal_boxes_queried_per_sample(method: str) -> None:
+    # build-infos interpolates every track at every sweep of a scene once (SweepBoxes) and takes each
+    # sample's instances and window sweeps from that table: each box must equal a per-sample query,
+    # bit for bit, and the per-track function too.
+    rng = np.random.default_rng(7)
+    tracks = [_random_track(rng, k, 0.5) for k in (1, 2, 7, 3, 12, 5)]
+    scene_times = np.sort(T0 + rng.integers(-2 * HALF_S, 14 * HALF_S, 40))
+    rows = np.array([4, 0, 2, 5])
+    window = np.array([30, 29, 27, 26, 25, 3])                        # k = 0 (newest) first, as a window
+    for outside in ("extrapolate", "hold"):
+        table = PackedTracks.from_tracks(tracks, method).boxes_at(scene_times, method, outside)
+        got = table.take(rows, window)
+        want = PackedTracks.from_tracks([tracks[i] for i in rows], method).boxes_at(scene_times[window], method,
+                                                                                    outside)
+        assert got.source.shape == (4, 6)
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype and np.array_equal(g, w)
+        for j, i in enumerate(rows):
+            one = boxes_at_times(tracks[i], scene_times[window], method, outside)
+            for g, w in zip(got, one):
+                assert np.array_equal(g[j], w)

@@ -9,6 +9,7 @@ from nusc_flowgt.gt.interp import (
     INTERP_METHODS,
     OUTSIDE_POLICIES,
     PackedTracks,
+    SweepBoxes,
     Track,
     boxes_at_times,
     center_tangents,
@@ -25,7 +26,7 @@ from nusc_flowgt.gt.labels import (
 )
 
 __all__ = [
-    "INTERP_METHODS", "OUTSIDE_POLICIES", "GTConfig", "PackedTracks", "SampleGT", "Track",
+    "INTERP_METHODS", "OUTSIDE_POLICIES", "GTConfig", "PackedTracks", "SampleGT", "SweepBoxes", "Track",
     "assign_points_to_boxes", "boxes_at_times", "center_displacement", "center_tangents",
     "check_interp_options", "compute_sample_gt", "point_flows", "rectification_transforms",
 ]

@@ -32,7 +32,7 @@ returns that annotation (source ``EXACT``), whatever the method.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final, Sequence
+from typing import Final, NamedTuple, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -119,6 +119,28 @@ def boxes_at_times(track: Track, query_us: NDArrayI64, method: str = "linear", o
     return c[0], q[0], s[0], src[0]
 
 
+class SweepBoxes(NamedTuple):
+    """Boxes of ``M`` tracks at ``S`` query times, in the tracks' frame (global for nuScenes).
+
+    Attributes:
+        centers: ``(M, S, 3)`` float64 m. quats: ``(M, S, 4)`` float64 ``(w, x, y, z)``.
+        sizes: ``(M, S, 3)`` float64 ``(w, l, h)`` m. source: ``(M, S)`` uint8 :class:`BoxSource`.
+    """
+
+    centers: NDArrayF64
+    quats: NDArrayF64
+    sizes: NDArrayF64
+    source: NDArrayU8
+
+    def take(self, rows: NDArrayI64, cols: NDArrayI64) -> "SweepBoxes":
+        """The boxes of tracks ``rows`` ``(M',)`` at query times ``cols`` ``(S',)``, in those orders
+        (the same values as querying those tracks at those times anew: every box depends only on
+        its own track and time)."""
+        r = np.asarray(rows, dtype=np.intp)[:, None]
+        c = np.asarray(cols, dtype=np.intp)[None, :]
+        return SweepBoxes(self.centers[r, c], self.quats[r, c], self.sizes[r, c], self.source[r, c])
+
+
 @dataclass(frozen=True)
 class PackedTracks:
     """``M`` tracks padded to a common length ``Kmax``, so boxes for all of them come in one pass.
@@ -165,9 +187,9 @@ class PackedTracks:
         return PackedTracks(self.times_us[r], self.counts[r], self.centers[r], self.quats[r], self.sizes[r],
                             self.tangents[r])
 
-    def boxes_at(self, query_us: NDArrayI64, method: str, outside: str
-                 ) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayU8]:
-        """Boxes of every track at every query time: ``(M, S, 3)``, ``(M, S, 4)``, ``(M, S, 3)``, ``(M, S)`` uint8."""
+    def boxes_at(self, query_us: NDArrayI64, method: str, outside: str) -> SweepBoxes:
+        """Boxes of every track at every query time ``(S,)`` int64 us (e.g. all sweeps of a scene,
+        then :meth:`SweepBoxes.take` per sample)."""
         check_interp_options(method, outside)
         query = np.asarray(query_us, dtype=np.int64).reshape(-1)
         m, kmax = self.times_us.shape
@@ -218,7 +240,7 @@ class PackedTracks:
                                       self.tangents[rows, i1][inside] * h[:, None], a[inside])
         quats = slerp(self.quats[rows, i0], self.quats[rows, i1], a)
         sizes = self.sizes[rows, size_idx]
-        return centers, quats, sizes, src
+        return SweepBoxes(centers, quats, sizes, src)
 
 
 def hermite(p0: NDArrayF64, p1: NDArrayF64, m0: NDArrayF64, m1: NDArrayF64, a: NDArrayF64) -> NDArrayF64:

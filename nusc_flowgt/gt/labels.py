@@ -43,7 +43,7 @@ from nusc_flowgt.constants import BoxSource, Segment
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import inv_transform, make_transform, quat_to_rotmat, yaw_from_rotmat
 from nusc_flowgt.gt import _kernels
-from nusc_flowgt.gt.interp import INTERP_METHODS, OUTSIDE_POLICIES, PackedTracks, Track
+from nusc_flowgt.gt.interp import INTERP_METHODS, OUTSIDE_POLICIES, PackedTracks, SweepBoxes, Track
 
 NDArrayI32 = npt.NDArray[np.int32]
 
@@ -428,7 +428,8 @@ def _flow_table(motions: NDArrayFloat, motion_valid: NDArrayBool, ref: NDArrayFl
 
 
 def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_times_us: NDArrayInt,
-                      global_T_W: NDArrayFloat, tracks: Sequence[Track] | PackedTracks, annotated: NDArrayBool,
+                      global_T_W: NDArrayFloat, tracks: Sequence[Track] | PackedTracks | SweepBoxes,
+                      annotated: NDArrayBool,
                       nsweeps: int, config: GTConfig) -> SampleGT:
     """All ground truth of one keyframe sample (DESIGN.md section 3; policies in the module docstring).
 
@@ -440,7 +441,9 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
         global_T_W: ``(4, 4)`` float64, the keyframe LIDAR_TOP frame in global.
         tracks: ``M`` instances' annotations (global frame), in the order of the instance list; or the
             same already packed with ``config.interp`` (:meth:`PackedTracks.from_tracks`, e.g. once per
-            scene, then :meth:`PackedTracks.subset`).
+            scene, then :meth:`PackedTracks.subset`); or their boxes at ``sweep_times_us`` already
+            interpolated with ``config.interp`` and ``config.outside`` (``(M, S)``, e.g. at every sweep
+            of a scene once, then :meth:`SweepBoxes.take`).
         annotated: ``(M,)`` bool, annotated at this keyframe.
         nsweeps: ``K``, the build's window length (second axis of the per-instance outputs).
         config: :class:`GTConfig`.
@@ -466,7 +469,12 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
     if g_T_w.shape != (4, 4):
         raise ValueError(f"global_T_W must be (4, 4), got {g_T_w.shape}")
     ann = np.asarray(annotated, dtype=bool).reshape(-1)
-    m = tracks.counts.shape[0] if isinstance(tracks, PackedTracks) else len(tracks)
+    if isinstance(tracks, SweepBoxes):
+        m = tracks.source.shape[0]
+        if tracks.source.shape != (m, s):
+            raise ValueError(f"the boxes must be at the {s} sweep times, got {tracks.source.shape[1]}")
+    else:
+        m = tracks.counts.shape[0] if isinstance(tracks, PackedTracks) else len(tracks)
     if ann.shape != (m,):
         raise ValueError(f"annotated must be ({m},), got {ann.shape}")
 
@@ -476,8 +484,11 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
     W_T_O = np.broadcast_to(np.eye(4), (m, k_all, 4, 4)).copy()
     half = np.zeros((m, k_all, 3))
     if m:
-        packed = tracks if isinstance(tracks, PackedTracks) else PackedTracks.from_tracks(tracks, config.interp)
-        c_g, q_g, size, src = packed.boxes_at(times, config.interp, config.outside)
+        if isinstance(tracks, SweepBoxes):
+            c_g, q_g, size, src = tracks
+        else:
+            packed = tracks if isinstance(tracks, PackedTracks) else PackedTracks.from_tracks(tracks, config.interp)
+            c_g, q_g, size, src = packed.boxes_at(times, config.interp, config.outside)
         W_T_g = inv_transform(g_T_w)
         W_T_O[:, :s] = W_T_g @ make_transform(quat_to_rotmat(q_g), c_g)
         source[:, :s] = src
