@@ -233,9 +233,11 @@ def main() -> None:
     n = manifest["counts"]["samples"]
     nr = len(ref_tokens)
     # per-round ratios: (reference per sample) / (build per sample), (build) / (floor); wall and CPU
-    speed_wall = float(np.median([(rr[0] / nr) / (br.wall / n) for br, rr in zip(runs, ref_runs)]))
+    speed_rounds = [(rr[0] / nr) / (br.wall / n) for br, rr in zip(runs, ref_runs)]
+    floor_rounds = [br.wall / fr[0] for br, fr in zip(runs, floor_runs)]
+    speed_wall = float(np.median(speed_rounds))
     speed_cpu = float(np.median([(rr[1] / nr) / (br.cpu / n) for br, rr in zip(runs, ref_runs)]))
-    floor_wall = float(np.median([br.wall / fr[0] for br, fr in zip(runs, floor_runs)]))
+    floor_wall = float(np.median(floor_rounds))
     floor_cpu = float(np.median([br.cpu / fr[1] for br, fr in zip(runs, floor_runs)]))
     rss_main_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -268,9 +270,12 @@ def main() -> None:
     print(f"  first sample done after {first2:.2f} s with 2 worker processes ({first1:.2f} s in-process): "
           "worker start-up, paid once per build")
     print(f"speed-up vs reference : {speed_wall:6.1f}x wall, {speed_cpu:6.1f}x CPU (target >= 15x; median of "
-          "the per-round ratios)")
-    print(f"build / I/O floor     : {floor_wall:6.1f}x wall, {floor_cpu:6.1f}x CPU (target <= 2x; the floor mostly "
-          "waits for the disk, so its CPU time is small)")
+          f"the per-round ratios; rounds {min(speed_rounds):.1f}-{max(speed_rounds):.1f}x wall)")
+    print(f"build / I/O floor     : {floor_wall:6.2f}x wall, {floor_cpu:6.1f}x CPU (target <= 2x; rounds "
+          f"{min(floor_rounds):.2f}-{max(floor_rounds):.2f}x wall; the floor mostly waits for the disk, so its CPU "
+          "time is small)")
+    print("  per round, ms/sample wall: build " + " ".join(f"{r.wall / n * 1e3:.1f}" for r in runs)
+          + " | floor " + " ".join(f"{f[0] / n * 1e3:.1f}" for f in floor_runs))
     print(f"shard / input bytes   : {ratio_bytes:6.3f}    (target <= 0.75; {c['shard_bytes'] / 1e6:.1f} MB / "
           f"{c['input_bytes'] / 1e6:.1f} MB)")
     print(f"peak RSS: main process {rss_main_mb:.0f} MB (devkit tables included), "
