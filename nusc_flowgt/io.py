@@ -556,16 +556,18 @@ _INDEX_ARRAYS: Final[tuple[str, ...]] = ("boxes", "dynamic", "displacement", "an
 def read_shard_index(path: Path | str) -> dict[str, Any]:
     """A shard's attributes and per-sample and per-instance arrays (everything but the per-point rows
     and the per-(instance, sweep) arrays), as numpy arrays under their schema names."""
-    group, store = open_shard(path)
+    reader = ShardFile.open(path)
     try:
-        out: dict[str, Any] = {"attrs": dict(group.attrs)}
-        for spec in shard_arrays("sample"):
-            out[spec["name"]] = group[spec["name"]][...]
-        for name in _INDEX_ARRAYS:
-            out[name] = group[name][...]
+        out: dict[str, Any] = {"attrs": dict(reader.attrs)}
+        for name in [spec["name"] for spec in shard_arrays("sample")] + list(_INDEX_ARRAYS):
+            out[name] = reader.rows(name, 0, _ALL_ROWS)
         return out
     finally:
-        store.close()
+        reader.close()
+
+
+#: A ``stop`` past the end of any array (:meth:`ShardFile.rows` reads to the end).
+_ALL_ROWS: Final[int] = 1 << 62
 
 
 #: The codec pipeline :class:`ShardFile` decodes itself (what :class:`ShardWriter` writes).
