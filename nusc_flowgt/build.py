@@ -41,8 +41,8 @@ from nusc_flowgt.gt._kernels import sweep_to_W
 from nusc_flowgt.io import (ShardCodec, ShardWriter, prefetch, read_pcd_bin, read_shard_index, remove_path,
                             time_lag_seconds, write_atomic, write_parquet_atomic)
 from nusc_flowgt.plan import SamplePlan, ScenePlan, make_plans, version_splits
-from nusc_flowgt.schema import (BUILD_FORMAT, DIGEST, MANIFEST_NAME, SCHEMA_VERSION, canonical_json, file_digest,
-                                infos_arrow_schema)
+from nusc_flowgt.schema import (BUILD_FORMAT, DIGEST, MANIFEST_NAME, SCHEMA_VERSION, array_shape, canonical_json,
+                                file_digest, infos_arrow_schema, shard_arrays)
 
 #: The 13 tables of the official v1.0 layout (what the devkit loads).
 TABLE_NAMES: tuple[str, ...] = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor",
@@ -227,20 +227,27 @@ class SampleArrays:
 
 
 def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, config: BuildConfig,
-                          scene_boxes: SweepBoxes | None = None) -> SampleArrays:
+                          scene_boxes: SweepBoxes | None = None,
+                          buffers: Callable[[int], dict[str, np.ndarray]] | None = None) -> SampleArrays:
     """Load a sample's window, drop non-finite points, move every sweep to W and compute its GT.
 
     Points are ordered sweep 0 (keyframe) first, each sweep in file order. The GT is computed on the
     float32 coordinates that are stored, so flows and memberships refer to exactly those points.
     ``scene_boxes``: the boxes of all of ``plan.tracks`` at every sweep of the scene
-    (:func:`scene_sweep_boxes`, once per scene), or None to interpolate them here.
+    (:func:`scene_sweep_boxes`, once per scene), or None to interpolate them here. ``buffers``: given
+    a number of rows, ``(rows, ...)`` arrays to write the per-point arrays into (e.g.
+    :meth:`ShardWriter.sample_buffers`); the returned per-point arrays are then leading rows of them.
     """
     W_T_sweep = plan.W_T_sweep(sample)
     paths = [dataroot / rel for rel in plan.window_files(sample)]
     rows = [os.stat(path).st_size // PCD_BIN_POINT_BYTES for path in paths]
     total = int(sum(rows))
-    xyz = np.empty((total, 3), np.float32)
-    intensity = np.empty(total, np.float32)
+    if buffers is not None:
+        out = buffers(total)
+    else:
+        out = {spec["name"]: np.empty(array_shape(spec, {"N": total, "K": plan.nsweeps}), spec["dtype"])
+               for spec in shard_arrays("point")}
+    xyz, intensity = out["xyz"], out["intensity"]
     counts = []
     start = 0
     for path, n_rows, t in zip(paths, rows, W_T_sweep):
@@ -252,10 +259,10 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
                           bool(np.array_equal(t, np.eye(4))), xyz[start:], intensity[start:])
         counts.append(kept)
         start += kept
-    dropped = total - start
-    if dropped:  # rows with a NaN / inf x, y, z or intensity were dropped (the ring column is unused)
-        xyz, intensity = xyz[:start], intensity[:start]
-    sweep_index = np.repeat(np.arange(len(counts), dtype=np.uint8), counts)
+    dropped = total - start  # rows with a NaN / inf x, y, z or intensity (the ring column is unused)
+    points = {name: a[:start] for name, a in out.items()}
+    sweep_index = points["sweep_index"]
+    sweep_index[:] = np.repeat(np.arange(len(counts), dtype=np.uint8), counts)
     inst = sample.instances
     if inst.size > MAX_INSTANCES_PER_SAMPLE:
         raise FlowGTError(f"sample {sample.token} has {inst.size} instances, more than the shard's int16 "
@@ -263,13 +270,12 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
     annotated = sample.annotated
     sweep_times = plan.sweep_times_of(sample)
     tracks = scene_boxes.take(inst, sample.window) if scene_boxes is not None else [plan.tracks[i] for i in inst]
-    gt = compute_sample_gt(xyz, sweep_index, sweep_times, plan.global_T_W(sample), tracks, annotated,
-                           plan.nsweeps, config.gt)
+    gt = compute_sample_gt(points["xyz"], sweep_index, sweep_times, plan.global_T_W(sample), tracks, annotated,
+                           plan.nsweeps, config.gt,
+                           out=(points["instance"], points["segment"], points["flow"], points["flow_valid"]))
     num_points = gt.num_points
     return SampleArrays(
-        points={"xyz": xyz, "intensity": intensity,
-                "sweep_index": sweep_index, "instance": gt.instance.astype(np.int16), "segment": gt.segment,
-                "flow_valid": gt.flow_valid, "flow": gt.flow},
+        points=points,
         instances={"motions": gt.motions, "motion_valid": gt.motion_valid, "boxes": gt.boxes,
                    "boxes_sweep": gt.boxes_sweep, "box_source": gt.box_source, "dynamic": gt.dynamic,
                    "displacement": gt.displacement, "annotated": annotated, "num_points": num_points},
@@ -333,7 +339,7 @@ def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -
         for i, sample in enumerate(todo):
             if i + 1 < len(todo):  # the disk reads the next window while this one is computed
                 prefetch([dataroot / rel for rel in plan.window_files(todo[i + 1])])
-            arrs = compute_sample_arrays(dataroot, plan, sample, config, boxes)
+            arrs = compute_sample_arrays(dataroot, plan, sample, config, boxes, writer.sample_buffers)
             writer.add_sample(sample.token, arrs.points, arrs.instances, arrs.sweep_num_points,
                               arrs.sweep_time_lag, arrs.num_dropped_points)
             n += 1

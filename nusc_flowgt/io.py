@@ -293,7 +293,10 @@ class _ZipZarr:
 class _ChunkStream:
     """Appends rows to one array along axis 0, encoding and writing each chunk when it is full.
 
-    A chunk whose values all equal the fill value is not written (zarr reads it as the fill value).
+    The rows not yet written (fewer than a chunk) wait at the front of a staging buffer. A caller may
+    also produce a sample's rows right behind them (:meth:`reserve`, then :meth:`append` of that view):
+    full chunks are then encoded from where they lie, with no copy. A chunk whose values all equal
+    the fill value is not written (zarr reads it as the fill value).
     """
 
     def __init__(self, out: _ZipZarr, name: str, trailing: tuple[int, ...], dtype: np.dtype, chunk: int,
@@ -307,8 +310,31 @@ class _ChunkStream:
         self.n_chunks = 0
         self.suffix = "/0" * len(trailing)
 
+    def reserve(self, n: int) -> np.ndarray:
+        """A writable ``(n, ...)`` view of the staging rows right after the pending ones; fill (a leading
+        part of) it, then pass that part to :meth:`append`. Valid until the next ``reserve`` or ``append``."""
+        need = self.fill + n
+        if need > self.buf.shape[0]:
+            grown = np.empty((max(need, 2 * self.buf.shape[0]),) + self.trailing, dtype=self.buf.dtype)
+            grown[:self.fill] = self.buf[:self.fill]
+            self.buf = grown
+        return self.buf[self.fill:need]
+
     def append(self, rows: np.ndarray) -> None:
-        i, n = 0, rows.shape[0]
+        n = rows.shape[0]
+        if n and rows.dtype == self.buf.dtype and self.fill + n <= self.buf.shape[0] \
+                and rows.ctypes.data == self.buf[self.fill:].ctypes.data:
+            # Rows produced in place (reserve): encode the full chunks where they lie, keep the rest.
+            self.fill += n
+            full = self.fill // self.chunk
+            for c in range(full):
+                self._write(self.buf[c * self.chunk:(c + 1) * self.chunk])
+            if full:
+                rest = self.fill - full * self.chunk              # < chunk <= full * chunk: no overlap
+                self.buf[:rest] = self.buf[full * self.chunk:self.fill]
+                self.fill = rest
+            return
+        i = 0
         while i < n:
             if self.fill == 0 and n - i >= self.chunk and rows.dtype == self.buf.dtype:
                 self._write(np.ascontiguousarray(rows[i:i + self.chunk]))  # a whole chunk: no copy into buf
@@ -319,7 +345,7 @@ class _ChunkStream:
             self.fill += take
             i += take
             if self.fill == self.chunk:
-                self._write(self.buf)
+                self._write(self.buf[:self.chunk])
                 self.fill = 0
 
     def _write(self, block: np.ndarray) -> None:
@@ -335,8 +361,9 @@ class _ChunkStream:
         """Write the last partial chunk; returns the number of rows."""
         total = self.n_chunks * self.chunk + self.fill
         if self.fill:
-            self.buf[self.fill:] = self.fill_value  # zarr stores edge chunks at full size
-            self._write(self.buf)
+            block = self.buf[:self.chunk]
+            block[self.fill:] = self.fill_value  # zarr stores edge chunks at full size
+            self._write(block)
             self.fill = 0
         return total
 
@@ -391,6 +418,13 @@ class ShardWriter:
         self.index: dict[str, Any] | None = None
         self.n_points = 0
         self.n_instances = 0
+
+    def sample_buffers(self, n: int) -> dict[str, np.ndarray]:
+        """Writable ``(n, ...)`` arrays for the next sample's per-point rows, one per ``point`` array of the
+        shard schema, inside the writer's staging buffers: fill them (or their first rows) and pass those
+        to :meth:`add_sample`, which then encodes them where they lie instead of copying them. Valid
+        until the next ``sample_buffers`` or ``add_sample``."""
+        return {name: stream.reserve(n) for name, stream in self.points.items()}
 
     def add_sample(self, token: str, point_arrays: dict[str, np.ndarray], instance_arrays: dict[str, np.ndarray],
                    sweep_num_points: NDArrayInt, sweep_time_lag: NDArrayF32, num_dropped_points: int) -> None:

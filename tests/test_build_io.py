@@ -68,6 +68,40 @@ def test_round_trip_with_edge_and_empty_chunks(tmp_path: Path, chunk: int) -> No
     _assert_fast_rows_equal_zarr(path, g)
 
 
+@pytest.mark.parametrize("chunk", [7, 64, 1000])
+def test_rows_written_into_the_writers_buffers_give_the_same_shard_bytes(tmp_path: Path, chunk: int) -> None:
+    # build-infos fills ShardWriter.sample_buffers (no copy of full chunks) and sometimes passes only their
+    # first rows (dropped NaN points); a sample larger than the staging buffer makes it grow. The file must
+    # be byte-identical to giving the writer the same rows as separate arrays.
+    rng = np.random.default_rng(100 + chunk)
+    samples = [_sample(rng, 150, 4), _sample(rng, 0, 0), _sample(rng, 2500, 7), _sample(rng, 33, 1),
+               _sample(rng, 990, 2)]
+    kept = [150, 0, 2400, 33, 990]                     # rows kept of each sample; the others are NaN rows
+    attrs = {"scene_name": "s", "scene_token": "t", "split": "x", "nsweeps": K, "config_sha256": "0" * 64}
+    codec = ShardCodec(point_chunk=chunk, instance_chunk=5)
+    digests = []
+    for mode in ("arrays", "buffers", "mixed"):
+        path = tmp_path / mode / "scene.zarr.zip"
+        path.parent.mkdir()
+        w = ShardWriter(path, K, codec, attrs)
+        for i, ((pts, inst), n) in enumerate(zip(samples, kept)):
+            if mode == "arrays" or (mode == "mixed" and i % 2):
+                rows = {name: a[:n] for name, a in pts.items()}
+            else:
+                bufs = w.sample_buffers(pts["xyz"].shape[0])
+                for name, a in pts.items():
+                    bufs[name][...] = a
+                rows = {name: b[:n] for name, b in bufs.items()}
+            inst = {name: a[:samples[i][1]["boxes"].shape[0]] for name, a in inst.items()}
+            w.add_sample(f"tok{i}", rows, inst, np.array([n]), time_lag_seconds(10, np.array([10])), 0)
+        digests.append(w.finish())
+        g = zarr.open_group(zarr.storage.ZipStore(path, mode="r"), mode="r")
+        for name in pts:
+            want = np.concatenate([p[name][:n] for (p, _), n in zip(samples, kept)])
+            assert g[name][...].tobytes() == want.tobytes(), (mode, name)
+    assert digests[0] == digests[1] == digests[2]
+
+
 def _assert_fast_rows_equal_zarr(path: Path, g: zarr.Group) -> None:
     """ShardFile (what BuildReader reads with) gives zarr's rows for every array and many row ranges,
     including ranges across chunk borders, inside never-written (all-fill) chunks and past the end."""

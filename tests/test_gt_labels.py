@@ -325,3 +325,30 @@ def test_config_and_input_checks() -> None:
     with pytest.raises(ValueError, match="sweep_index"):
         compute_sample_gt(np.zeros((2, 3)), np.array([0, 3], np.uint8), SWEEP_TIMES[:2], global_T_W, [],
                           np.zeros(0, bool), K, GTConfig())
+
+
+def test_labels_written_into_given_arrays_equal_the_allocated_ones() -> None:
+    # build-infos passes the shard writer's buffers (int16 instances, as the shard stores them) as `out`.
+    yaw, speed = 0.4, 8.0
+    d = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    c0 = transform_points(global_T_W, np.array([[10.0, 4.0, -0.9]]))[0]
+    center_fn, yaw_fn = (lambda t: c0 + speed * t * d), (lambda t: yaw)
+    tracks = [_track(T_KEY + HALF_S * np.array([-2, -1, 0, 1]), center_fn, yaw_fn), _static_track(-12.0, 5.0)]
+    pts, sw, _ = _points_in_object(center_fn, yaw_fn, CAR, 30, np.random.default_rng(3))
+    bg = np.random.default_rng(4).uniform(-20, 20, (400, 3))
+    xyz = np.vstack([pts, bg]).astype(np.float32)
+    sweep = np.r_[sw, np.zeros(400, np.uint8)]
+    args = (xyz, sweep, SWEEP_TIMES, global_T_W, tracks, np.array([True, True]), K, GTConfig())
+    want = compute_sample_gt(*args)
+    assert want.instance.dtype == np.int32 and (want.instance == 0).sum() == len(pts)
+    n = len(xyz)
+    for inst_dtype in (np.int16, np.int32):
+        out = (np.full(n, 7, inst_dtype), np.full(n, 9, np.uint8), np.full((n, 3), 5, np.float32), np.zeros(n, bool))
+        got = compute_sample_gt(*args, out=out)
+        assert got.instance is out[0] and got.flow is out[2]
+        np.testing.assert_array_equal(got.instance, want.instance)
+        for name in ("segment", "flow", "flow_valid", "num_points", "motions"):
+            assert np.array_equal(getattr(got, name), getattr(want, name)), name
+    with pytest.raises(ValueError, match="out flow"):
+        compute_sample_gt(*args, out=(np.empty(n, np.int16), np.empty(n, np.uint8), np.empty((n, 3), np.float64),
+                                      np.empty(n, bool)))

@@ -126,8 +126,8 @@ def member_labels(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], gri
         pts .. box_id: as :func:`member_boxes`; ``box_id[b]`` is the flat ``m * K + k`` of box ``b``.
         instance_of: ``(MK,)`` int32. segment_of: ``(MK,)`` uint8. table: ``(MK, 16)`` float32 flow
             table. motion_valid: ``(MK,)`` bool.
-        instance: ``(N,)`` int32, segment: ``(N,)`` uint8, flow: ``(N, 3)`` float32, flow_valid:
-            ``(N,)`` bool, written. box_points: ``(MK,)`` int64, incremented.
+        instance: ``(N,)`` int32 or int16, segment: ``(N,)`` uint8, flow: ``(N, 3)`` float32,
+            flow_valid: ``(N,)`` bool, written. box_points: ``(MK,)`` int64, incremented.
     """
     nyb, x0, y0, inv, lastx, lasty = _grid_consts(grid, ny)
     for i in range(pts.shape[0]):

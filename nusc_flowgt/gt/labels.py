@@ -113,7 +113,8 @@ class SampleGT:
     identity motions, motion_valid False.
 
     Attributes:
-        instance: ``(N,)`` int32, -1 none, else an index into the instance list passed in.
+        instance: ``(N,)`` int32 (or int16, see ``out`` of :func:`compute_sample_gt`), -1 none, else an
+            index into the instance list passed in.
         segment: ``(N,)`` uint8 :class:`~nusc_flowgt.constants.Segment` codes 0/1/2.
         flow: ``(N, 3)`` float32 ``R @ p - p`` in W for member points with valid motion; 0 otherwise.
         flow_valid: ``(N,)`` bool; False for member points whose motion is not valid.
@@ -427,10 +428,25 @@ def _flow_table(motions: NDArrayFloat, motion_valid: NDArrayBool, ref: NDArrayFl
     return table.astype(np.float32), mv
 
 
+def _label_outputs(n: int, out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The per-point outputs of :func:`compute_sample_gt`: ``out`` after checking it, or new arrays."""
+    if out is None:
+        return (np.empty(n, dtype=np.int32), np.empty(n, dtype=np.uint8), np.empty((n, 3), dtype=np.float32),
+                np.empty(n, dtype=bool))
+    specs = (("instance", (n,), (np.int32, np.int16)), ("segment", (n,), (np.uint8,)),
+             ("flow", (n, 3), (np.float32,)), ("flow_valid", (n,), (np.bool_,)))
+    for a, (name, shape, dtypes) in zip(out, specs):
+        if a.shape != shape or a.dtype not in dtypes or not a.flags.c_contiguous or not a.flags.writeable:
+            raise ValueError(f"out {name} must be a writable C-contiguous {shape} array of "
+                             f"{' or '.join(np.dtype(d).name for d in dtypes)}, got {a.dtype} {a.shape}")
+    return out
+
+
 def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_times_us: NDArrayInt,
                       global_T_W: NDArrayFloat, tracks: Sequence[Track] | PackedTracks | SweepBoxes,
-                      annotated: NDArrayBool,
-                      nsweeps: int, config: GTConfig) -> SampleGT:
+                      annotated: NDArrayBool, nsweeps: int, config: GTConfig,
+                      out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> SampleGT:
     """All ground truth of one keyframe sample (DESIGN.md section 3; policies in the module docstring).
 
     Args:
@@ -447,9 +463,12 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
         annotated: ``(M,)`` bool, annotated at this keyframe.
         nsweeps: ``K``, the build's window length (second axis of the per-instance outputs).
         config: :class:`GTConfig`.
+        out: where to write the per-point labels (e.g. a shard writer's buffers): C-contiguous
+            ``instance`` ``(N,)`` int32 or int16, ``segment`` ``(N,)`` uint8, ``flow`` ``(N, 3)`` float32,
+            ``flow_valid`` ``(N,)`` bool; None to allocate them (instance int32).
 
     Returns:
-        :class:`SampleGT`.
+        :class:`SampleGT` (its per-point arrays are ``out`` when given).
     """
     pts = np.asarray(points_W)
     if pts.ndim != 2 or pts.shape[1] < 3:
@@ -516,16 +535,13 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
     grid, box_id = _box_grid(W_T_O[..., :3, 3], W_T_O[..., :3, :3], half, has_box, config.box_margin,
                              np.arange(m * k_all, dtype=np.int32).reshape(m, k_all))
     box_points = np.zeros(m * k_all, dtype=np.int64)
+    instance, segment, flow, flow_valid = _label_outputs(n, out)          # every entry written below
     if grid is None or n == 0:                                              # every point is background
-        instance = np.full(n, -1, dtype=np.int32)
-        segment = np.zeros(n, dtype=np.uint8)
-        flow = np.zeros((n, 3), dtype=np.float32)
-        flow_valid = np.ones(n, dtype=bool)
+        instance[:] = -1
+        segment[:] = Segment.BACKGROUND
+        flow[:] = 0
+        flow_valid[:] = True
     else:
-        instance = np.empty(n, dtype=np.int32)                            # every entry written by the kernel
-        segment = np.empty(n, dtype=np.uint8)
-        flow = np.empty((n, 3), dtype=np.float32)
-        flow_valid = np.empty(n, dtype=bool)
         instance_of = np.repeat(np.arange(m, dtype=np.int32), k_all)        # by flat (m, k) index
         segment_of = np.repeat(np.where(dynamic, Segment.DYNAMIC_FG, Segment.STATIC_FG).astype(np.uint8), k_all)
         table, mv = _flow_table(motions, motion_valid, W_T_O[..., :3, 3])
