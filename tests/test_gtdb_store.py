@@ -127,9 +127,10 @@ def test_zarr_alone_reads_what_the_memory_map_reads(built) -> None:
     zs.close()
     import zipfile
 
-    from nusc_flowgt.gtdb.store import ZIP_ALIGN, _zip_data_offset
+    from nusc_flowgt.gtdb.store import ZIP_ALIGN
+    from nusc_flowgt.io import zip_data_offset
     with open(root / "gtdb" / "points.zarr.zip", "rb") as f, zipfile.ZipFile(f) as zf:
-        assert all(_zip_data_offset(f, i) % ZIP_ALIGN == 0 for i in zf.infolist())
+        assert all(zip_data_offset(f, i.header_offset, i.filename) % ZIP_ALIGN == 0 for i in zf.infolist())
     t = pq.read_table(root / "gtdb" / "index.parquet")
     assert t.num_rows == len(db) and t.column("num_points").to_pylist() == db.counts_cum[:, -1].tolist()
 
@@ -173,7 +174,8 @@ def test_validate_finds_corruption(built, tmp_path: Path) -> None:
 def test_validate_checks_the_content(built, tmp_path: Path) -> None:
     import zipfile
 
-    from nusc_flowgt.gtdb.store import _zip_data_offset, load_part, save_part, write_gtdb
+    from nusc_flowgt.gtdb.store import load_part, save_part, write_gtdb
+    from nusc_flowgt.io import zip_data_offset
     _, samples = built
     make_db(tmp_path, samples)
     # A point moved by 5 m in a part, the database written from it (checksums and CRCs all consistent):
@@ -192,7 +194,7 @@ def test_validate_checks_the_content(built, tmp_path: Path) -> None:
     # A flipped byte inside a zip entry with the manifest updated: reported (bad CRC), not raised.
     pts = tmp_path / "gtdb" / "points.zarr.zip"
     with open(pts, "rb") as f, zipfile.ZipFile(f) as zf:
-        off = _zip_data_offset(f, zf.getinfo("xyz/c/0/0")) + 40
+        off = zip_data_offset(f, zf.getinfo("xyz/c/0/0").header_offset, "xyz") + 40
     raw = bytearray(pts.read_bytes())
     raw[off] ^= 0xFF
     pts.write_bytes(bytes(raw))

@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import mmap
 import os
-import struct
 import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple, Sequence
@@ -30,7 +29,7 @@ from nusc_flowgt import __version__
 from nusc_flowgt._types import NDArrayInt
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.gtdb.entries import EntryBatch
-from nusc_flowgt.io import remove_path, write_atomic, write_parquet_atomic
+from nusc_flowgt.io import _ZipZarr, remove_path, write_atomic, write_parquet_atomic, zip_data_offset
 from nusc_flowgt.schema import (DIGEST, SCHEMA_VERSION, arrow_type, file_digest, json_field_problems, load_schema,
                                 read_json_object)
 
@@ -43,11 +42,8 @@ MANIFEST_NAME = "manifest.json"
 SHARD_ROWS = 1 << 22
 CHUNK_ROWS = 1 << 16
 MIN_CHUNK_ROWS = 1 << 10
-#: Fixed timestamp of every zip entry (the zip format's epoch): the bytes depend only on the content.
-_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 #: Data of every zip entry starts at a multiple of this many bytes (padding in a local-header extra field).
 ZIP_ALIGN = 64
-_PAD_EXTRA_ID = 0xD935
 #: Tolerance (m) of the validator's check ``flow == motion @ p - p`` (float32 storage).
 FLOW_CHECK_TOL_M = 1e-3
 
@@ -117,43 +113,6 @@ def column_numpy(table: pa.Table, name: str) -> np.ndarray:
 
 # ---------------------------------------------------------------- writing
 
-class _AlignedZip:
-    """An uncompressed zip written entry by entry: sorted by the caller, fixed dates, data 64-byte aligned.
-
-    The alignment lets readers view an entry's bytes in a memory map as typed arrays. It is padding
-    inside a standard extra field of each local header, which zip readers skip.
-    """
-
-    def __init__(self, path: Path) -> None:
-        self.raw = open(path, "wb")
-        self.zf = zipfile.ZipFile(self.raw, "w", compression=zipfile.ZIP_STORED, allowZip64=True)
-
-    def put(self, name: str, data: bytes) -> None:
-        zip64 = len(data) * 1.05 > zipfile.ZIP64_LIMIT
-        info = zipfile.ZipInfo(name, date_time=_ZIP_DATE)
-        info.compress_type = zipfile.ZIP_STORED
-        info.create_system = 3
-        info.external_attr = 0o644 << 16
-        info.file_size = len(data)
-        start = self.raw.tell() + 30 + len(name.encode()) + 4 + (20 if zip64 else 0)
-        pad = (-start) % ZIP_ALIGN
-        info.extra = struct.pack("<HH", _PAD_EXTRA_ID, pad) + bytes(pad)
-        with self.zf.open(info, "w", force_zip64=zip64) as dst:
-            dst.write(data)
-
-    def close(self) -> None:
-        self.zf.close()
-        self.raw.flush()
-        os.fsync(self.raw.fileno())
-        self.raw.close()
-
-    def abort(self) -> None:
-        """Close without finishing (the caller removes the file)."""
-        if not self.raw.closed:
-            self.zf.fp = None  # do not write a central directory into a half-written file
-            self.raw.close()
-
-
 class _PointsWriter:
     """Writes the point arrays as a zipped Zarr group, one whole shard at a time.
 
@@ -166,7 +125,7 @@ class _PointsWriter:
         import zarr.storage
 
         self.mem: dict[str, Any] = {}
-        self.zip = _AlignedZip(path)
+        self.zip = _ZipZarr(path, align=ZIP_ALIGN)
         self.group = zarr.open_group(zarr.storage.MemoryStore(self.mem), mode="w",
                                      attributes={"format": GTDB_FORMAT, "schema_version": SCHEMA_VERSION})
         self.total = total
@@ -261,8 +220,8 @@ def write_gtdb(dst: Path, batches: Sequence[Path], nsweeps: int, meta: dict[str,
         "layout": {"shard_rows": writer.shard, "chunk_rows": writer.chunk},
         "counts": {"samples": int(meta.get("counts", {}).get("samples", 0)), "entries": int(table.num_rows),
                    "points": total, "entries_by_class": dict(sorted(by_class.items()))},
-        "files": {name: {"bytes": (dst / name).stat().st_size, DIGEST: file_digest(dst / name)}
-                  for name in (INDEX_NAME, POINTS_NAME)},
+        "files": {name: {"bytes": (dst / name).stat().st_size, DIGEST: digest}
+                  for name, digest in ((INDEX_NAME, file_digest(dst / INDEX_NAME)), (POINTS_NAME, writer.zip.digest))},
     }
     write_atomic(dst / MANIFEST_NAME, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
     return manifest
@@ -317,15 +276,6 @@ class _Segmented:
         return self.take(np.arange(start, stop))
 
 
-def _zip_data_offset(f: Any, info: zipfile.ZipInfo) -> int:
-    f.seek(info.header_offset)
-    hdr = f.read(30)
-    if hdr[:4] != b"PK\x03\x04":
-        raise ValueError(f"bad local header for {info.filename}")
-    n, m = struct.unpack("<HH", hdr[26:30])
-    return int(info.header_offset + 30 + n + m)
-
-
 def _mmap_arrays(path: Path) -> tuple[dict[str, _Segmented], mmap.mmap] | None:
     """Memory-mapped views of the point arrays, or None where the file does not allow it
     (compressed zip members, other codecs, non-contiguous shards): the caller then reads via zarr."""
@@ -360,7 +310,7 @@ def _mmap_arrays(path: Path) -> tuple[dict[str, _Segmented], mmap.mmap] | None:
                 rows = min(shard_rows, shape[0] - s * shard_rows)
                 n_in = -(-rows // chunk_rows)
                 n_idx = shard_rows // chunk_rows
-                data_off = _zip_data_offset(f, info)
+                data_off = zip_data_offset(f, info.header_offset, f"{path}: entry {key}")
                 f.seek(data_off + info.file_size - (16 * n_idx + 4))
                 idx = np.frombuffer(f.read(16 * n_idx), dtype="<u8").reshape(n_idx, 2)[:n_in]
                 cb = chunk_rows * row_bytes
