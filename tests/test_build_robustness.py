@@ -197,6 +197,32 @@ def test_non_finite_points_are_dropped_and_counted(tmp_path: Path, synthetic_min
     assert validate_build(out) == []
 
 
+def test_a_sweep_file_that_grows_during_the_build_is_reported(tmp_path: Path, synthetic_mini: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    # The rows of each sample are sized from the files before they are read: a file that changes in
+    # between must stop the build with its name (and never write past the sample's rows).
+    import nusc_flowgt.build as build_mod
+
+    read = build_mod.read_pcd_bin
+    victim: list[Path] = []
+
+    def growing(path: Path) -> np.ndarray:
+        raw = read(path)
+        if not victim and path.parent.parent.name == "sweeps":
+            victim.append(path)
+            return np.concatenate([raw, raw[:7]])
+        return raw
+
+    monkeypatch.setattr(build_mod, "read_pcd_bin", growing)
+    with pytest.raises(FlowGTError, match="changed size") as err:
+        build_infos(synthetic_mini, VERSION, tmp_path / "out", splits=list(SPLITS))
+    assert str(victim[0]) in str(err.value) and "--resume" in str(err.value)
+    assert not (tmp_path / "out" / "manifest.json").exists()
+    import gc
+
+    assert gc.get_freeze_count() == 0          # what the build froze for its duration is thawed again
+
+
 # ------------------------------------------------------------------ determinism: SIGKILL + resume, workers
 
 _KILLER = textwrap.dedent("""
