@@ -247,22 +247,21 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
     else:
         out = {spec["name"]: np.empty(array_shape(spec, {"N": total, "K": plan.nsweeps}), spec["dtype"])
                for spec in shard_arrays("point")}
-    xyz, intensity = out["xyz"], out["intensity"]
+    xyz, intensity, sweep_index = out["xyz"], out["intensity"], out["sweep_index"]
     counts = []
     start = 0
-    for path, n_rows, t in zip(paths, rows, W_T_sweep):
+    for k, (path, n_rows, t) in enumerate(zip(paths, rows, W_T_sweep)):
         # Each sweep is moved to W right after it is read, while its rows are still in the CPU cache.
         raw = read_pcd_bin(path)
         if raw.shape[0] != n_rows:
             raise FlowGTError(f"{path} changed size while the build was reading it; rerun with --resume")
         kept = sweep_to_W(raw, t[:3, :3].astype(np.float32), t[:3, 3].astype(np.float32),
                           bool(np.array_equal(t, np.eye(4))), xyz[start:], intensity[start:])
+        sweep_index[start:start + kept] = k
         counts.append(kept)
         start += kept
     dropped = total - start  # rows with a NaN / inf x, y, z or intensity (the ring column is unused)
     points = {name: a[:start] for name, a in out.items()}
-    sweep_index = points["sweep_index"]
-    sweep_index[:] = np.repeat(np.arange(len(counts), dtype=np.uint8), counts)
     inst = sample.instances
     if inst.size > MAX_INSTANCES_PER_SAMPLE:
         raise FlowGTError(f"sample {sample.token} has {inst.size} instances, more than the shard's int16 "
@@ -270,7 +269,7 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
     annotated = sample.annotated
     sweep_times = plan.sweep_times_of(sample)
     tracks = scene_boxes.take(inst, sample.window) if scene_boxes is not None else [plan.tracks[i] for i in inst]
-    gt = compute_sample_gt(points["xyz"], sweep_index, sweep_times, plan.global_T_W(sample), tracks, annotated,
+    gt = compute_sample_gt(points["xyz"], points["sweep_index"], sweep_times, plan.global_T_W(sample), tracks, annotated,
                            plan.nsweeps, config.gt,
                            out=(points["instance"], points["segment"], points["flow"], points["flow_valid"]))
     num_points = gt.num_points

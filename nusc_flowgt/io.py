@@ -254,7 +254,7 @@ class _StoredZip:
 _ZARR_DOCS: dict[str, dict[str, Any]] = {}
 
 
-class _ZipZarr:
+class ZipZarrWriter:
     """A Zarr v3 hierarchy written straight into a zip file, one entry per key, each key once.
 
     Chunks are encoded here (C order, little endian, Blosc) and written as they are produced;
@@ -322,7 +322,7 @@ class _ChunkStream:
     the fill value is not written (zarr reads it as the fill value).
     """
 
-    def __init__(self, out: _ZipZarr, name: str, trailing: tuple[int, ...], dtype: np.dtype, chunk: int,
+    def __init__(self, out: ZipZarrWriter, name: str, trailing: tuple[int, ...], dtype: np.dtype, chunk: int,
                  codec: ShardCodec, fill: Any) -> None:
         self.out, self.name, self.chunk, self.fill_value = out, name, chunk, fill
         self.trailing = trailing
@@ -429,7 +429,7 @@ class ShardWriter:
         self.nsweeps = nsweeps
         self.codec = codec
         self.attributes = {"format": SHARD_FORMAT, "schema_version": SCHEMA_VERSION, **attributes}
-        self.out = _ZipZarr(self.tmp_zip)
+        self.out = ZipZarrWriter(self.tmp_zip)
         self.points: dict[str, _ChunkStream] = {}
         for spec in shard_arrays("point"):
             trailing = array_shape(spec, {"N": 0, "K": nsweeps})[1:]

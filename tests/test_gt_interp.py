@@ -181,21 +181,6 @@ def test_options_and_track_checks() -> None:
 
 
 @pytest.mark.parametrize("method", ["linear", "cubic"])
-def test_a_subset_of_packed_tracks_gives_the_boxes_of_packing_that_subset(method: str) -> None:
-    # build-infos packs a scene's tracks once and takes each sample's instances from them: the
-    # longer padding of the whole scene must not change any box.
-    rng = np.random.default_rng(5)
-    tracks = [_random_track(rng, k, 0.5) for k in (1, 2, 7, 3, 12, 5)]
-    rows = np.array([4, 0, 2, 5])
-    query = T0 + rng.integers(-2 * HALF_S, 14 * HALF_S, 9)
-    for outside in ("extrapolate", "hold"):
-        got = PackedTracks.from_tracks(tracks, method).subset(rows).boxes_at(query, method, outside)
-        want = PackedTracks.from_tracks([tracks[i] for i in rows], method).boxes_at(query, method, outside)
-        for g, w in zip(got, want):
-            assert g.dtype == w.dtype and np.array_equal(g, w)
-
-
-@pytest.mark.parametrize("method", ["linear", "cubic"])
 def test_boxes_taken_from_a_whole_scene_equal_boxes_queried_per_sample(method: str) -> None:
     # build-infos interpolates every track at every sweep of a scene once (SweepBoxes) and takes each
     # sample's instances and window sweeps from that table: each box must equal a per-sample query,

@@ -181,12 +181,6 @@ class PackedTracks:
                 tangents[i, :k] = center_tangents(t.times_us, t.centers)
         return cls(times, counts, centers, quats, sizes, tangents)
 
-    def subset(self, rows: NDArrayI64) -> "PackedTracks":
-        """The tracks ``rows`` ``(M',)`` of these, in that order (the same boxes as packing them anew)."""
-        r = np.asarray(rows, dtype=np.intp)
-        return PackedTracks(self.times_us[r], self.counts[r], self.centers[r], self.quats[r], self.sizes[r],
-                            self.tangents[r])
-
     def boxes_at(self, query_us: NDArrayI64, method: str, outside: str) -> SweepBoxes:
         """Boxes of every track at every query time ``(S,)`` int64 us (e.g. all sweeps of a scene,
         then :meth:`SweepBoxes.take` per sample)."""

@@ -456,8 +456,8 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
             ``[0]`` is the keyframe's LIDAR_TOP timestamp (= the sample's, so annotated boxes are EXACT).
         global_T_W: ``(4, 4)`` float64, the keyframe LIDAR_TOP frame in global.
         tracks: ``M`` instances' annotations (global frame), in the order of the instance list; or the
-            same already packed with ``config.interp`` (:meth:`PackedTracks.from_tracks`, e.g. once per
-            scene, then :meth:`PackedTracks.subset`); or their boxes at ``sweep_times_us`` already
+            same already packed with ``config.interp`` (:meth:`PackedTracks.from_tracks`); or their boxes
+            at ``sweep_times_us`` already
             interpolated with ``config.interp`` and ``config.outside`` (``(M, S)``, e.g. at every sweep
             of a scene once, then :meth:`SweepBoxes.take`).
         annotated: ``(M,)`` bool, annotated at this keyframe.

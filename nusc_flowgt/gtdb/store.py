@@ -29,7 +29,7 @@ from nusc_flowgt import __version__
 from nusc_flowgt._types import NDArrayInt
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.gtdb.entries import EntryBatch
-from nusc_flowgt.io import _ZipZarr, remove_path, write_atomic, write_parquet_atomic, zip_data_offset
+from nusc_flowgt.io import ZipZarrWriter, remove_path, write_atomic, write_parquet_atomic, zip_data_offset
 from nusc_flowgt.schema import (DIGEST, SCHEMA_VERSION, arrow_type, file_digest, json_field_problems, load_schema,
                                 read_json_object)
 
@@ -125,7 +125,7 @@ class _PointsWriter:
         import zarr.storage
 
         self.mem: dict[str, Any] = {}
-        self.zip = _ZipZarr(path, align=ZIP_ALIGN)
+        self.zip = ZipZarrWriter(path, align=ZIP_ALIGN)
         self.group = zarr.open_group(zarr.storage.MemoryStore(self.mem), mode="w",
                                      attributes={"format": GTDB_FORMAT, "schema_version": SCHEMA_VERSION})
         self.total = total
