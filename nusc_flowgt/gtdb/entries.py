@@ -124,10 +124,13 @@ def extract_entries(sample: Sample, min_points: int = 5) -> EntryBatch:
     m, k = len(sample.instance_tokens), sample.nsweeps
     if m == 0:
         return empty_batch(k)
-    inst = np.asarray(sample.instance, dtype=np.int64)
-    sweep = np.asarray(sample.sweep_index, dtype=np.int64)
-    member = (inst >= 0) & (sweep < k)
-    counts = np.bincount(inst[member] * k + sweep[member], minlength=m * k).reshape(m, k)
+    # Work on the member points only (most points are background): index, instance, sweep of each.
+    fg = np.flatnonzero(np.asarray(sample.instance) >= 0)
+    inst = np.asarray(sample.instance)[fg].astype(np.int64)
+    sweep = np.asarray(sample.sweep_index)[fg].astype(np.int64)
+    member = sweep < k
+    fg, inst, sweep = fg[member], inst[member], sweep[member]
+    counts = np.bincount(inst * k + sweep, minlength=m * k).reshape(m, k)
     is_det = np.array([c in DETECTION_CLASSES for c in sample.instance_class], dtype=bool)
     keep = (np.asarray(sample.instance_annotated, bool) & is_det & ~np.asarray(sample.pasted, bool)
             & np.isfinite(sample.boxes).all(axis=1) & (counts.sum(axis=1) >= min_points))
@@ -136,9 +139,10 @@ def extract_entries(sample: Sample, min_points: int = 5) -> EntryBatch:
         return empty_batch(k)
     rank = np.full(m, -1, dtype=np.int64)
     rank[ids] = np.arange(ids.size)
-    pt_rank = np.where(member, rank[np.where(inst >= 0, inst, 0)], -1)
-    sel = np.flatnonzero(pt_rank >= 0)
-    order = sel[np.argsort(pt_rank[sel] * k + sweep[sel], kind="stable")]  # by entry, then sweep, stable
+    pt_rank = rank[inst]
+    sel = pt_rank >= 0
+    # Point indices by entry, then sweep; stable, so each sweep keeps the sample's point order.
+    order = fg[sel][np.argsort(pt_rank[sel] * k + sweep[sel], kind="stable")]
     bounds = np.concatenate([[0], np.cumsum(counts[ids].sum(axis=1))])
 
     boxes = np.asarray(sample.boxes, dtype=np.float64)[ids]
@@ -187,7 +191,7 @@ def extract_entries(sample: Sample, min_points: int = 5) -> EntryBatch:
         xyz=xyz.astype(np.float32),
         intensity=np.ascontiguousarray(pts[:, 3], dtype=np.float32),
         time_lag=np.ascontiguousarray(pts[:, 4], dtype=np.float32),
-        sweep_index=sweep[order].astype(np.uint8),
+        sweep_index=np.asarray(sample.sweep_index)[order].astype(np.uint8),
         flow=flow.astype(np.float32),
         flow_valid=np.take(np.asarray(sample.flow_valid, dtype=bool), order),
     )
