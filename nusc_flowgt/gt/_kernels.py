@@ -234,15 +234,23 @@ def flows_into(pts: npt.NDArray[np.floating], mk: NDArrayI32, table: npt.NDArray
         flow: ``(N, 3)`` float32, written. flow_valid: ``(N,)`` bool, written.
     """
     for i in range(pts.shape[0]):
-        b = mk[i]
-        if b < 0:
-            flow[i, 0] = 0
-            flow[i, 1] = 0
-            flow[i, 2] = 0
-            flow_valid[i] = True
-            continue
-        flow_valid[i] = motion_valid[b]
-        _flow_into(pts, i, table, b, flow)
+        _flow_valid_into(pts, i, mk[i], table, motion_valid, flow, flow_valid)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _flow_valid_into(pts: npt.NDArray[np.floating], i: int, b: int, table: npt.NDArray[np.float32],
+                     motion_valid: npt.NDArray[np.bool_], flow: npt.NDArray[np.float32],
+                     flow_valid: npt.NDArray[np.bool_]) -> None:
+    """``flow[i]`` and ``flow_valid[i]`` of point ``i`` of flat box ``b``: by :func:`_flow_into` and
+    ``motion_valid[b]``; for ``b < 0`` (background) 0 and True."""
+    if b < 0:
+        flow[i, 0] = 0
+        flow[i, 1] = 0
+        flow[i, 2] = 0
+        flow_valid[i] = True
+        return
+    flow_valid[i] = motion_valid[b]
+    _flow_into(pts, i, table, b, flow)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -257,16 +265,11 @@ def _label_into(pts: npt.NDArray[np.floating], i: int, b: int, instance_of: NDAr
     if b < 0:
         instance[i] = -1
         segment[i] = 0
-        flow[i, 0] = 0
-        flow[i, 1] = 0
-        flow[i, 2] = 0
-        flow_valid[i] = True
-        return
-    instance[i] = instance_of[b]
-    segment[i] = segment_of[b]
-    flow_valid[i] = motion_valid[b]
-    box_points[b] += 1
-    _flow_into(pts, i, table, b, flow)
+    else:
+        instance[i] = instance_of[b]
+        segment[i] = segment_of[b]
+        box_points[b] += 1
+    _flow_valid_into(pts, i, b, table, motion_valid, flow, flow_valid)
 
 
 @numba.njit(cache=True, nogil=True)
