@@ -33,40 +33,43 @@ def grid_cells(ix0: npt.NDArray[np.int64], ix1: npt.NDArray[np.int64], iy0: npt.
     ``box_g[b] * cells + ix * (ny + 2) + iy``). Returns ``cell_box`` ``((groups + 1) * cells,)``
     (-1 no box, ``b`` the one box, ``-2 - j`` several), ``multi_start`` ``(J + 1,)`` and
     ``multi_box`` ``(pairs,)`` (the boxes of the ``j``-th cell with several, ascending), all int32;
-    ``j`` counts those cells in key order.
+    ``j`` numbers those cells in the order their second box is met (ascending box). Only the covered
+    cells are visited, never the whole table (most of it is empty).
     """
     nyb = ny + 2
-    count = np.zeros((groups + 1) * cells, dtype=np.int32)
+    cell_box = np.full((groups + 1) * cells, -1, dtype=np.int32)
+    pairs = 0
     for b in range(ix0.shape[0]):
-        base = box_g[b] * cells
-        for ix in range(ix0[b], ix1[b] + 1):
-            for iy in range(iy0[b], iy1[b] + 1):
-                count[base + ix * nyb + iy] += 1
+        pairs += (ix1[b] - ix0[b] + 1) * (iy1[b] - iy0[b] + 1)
+    count = np.zeros(pairs, dtype=np.int32)      # boxes of the j-th cell with several (at most pairs)
     several = 0
-    for key in range(count.shape[0]):
-        if count[key] > 1:
-            several += 1
-    cell_box = np.full(count.shape[0], -1, dtype=np.int32)
-    multi_start = np.zeros(several + 1, dtype=np.int32)
-    j = 0
-    for key in range(count.shape[0]):
-        if count[key] > 1:
-            cell_box[key] = -2 - j
-            multi_start[j + 1] = multi_start[j] + count[key]
-            j += 1
-    fill = multi_start[:-1].copy()
-    multi_box = np.empty(multi_start[several], dtype=np.int32)
-    for b in range(ix0.shape[0]):            # ascending b: each cell's boxes in ascending order
+    for b in range(ix0.shape[0]):                # first box: cell_box = b; second: a new j
         base = box_g[b] * cells
         for ix in range(ix0[b], ix1[b] + 1):
             for iy in range(iy0[b], iy1[b] + 1):
                 key = base + ix * nyb + iy
-                if count[key] == 1:
+                v = cell_box[key]
+                if v == -1:
                     cell_box[key] = b
+                elif v >= 0:
+                    cell_box[key] = -2 - several
+                    count[several] = 2
+                    several += 1
                 else:
-                    j = -2 - cell_box[key]
-                    multi_box[fill[j]] = b
-                    fill[j] += 1
+                    count[-2 - v] += 1
+    multi_start = np.zeros(several + 1, dtype=np.int32)
+    for j in range(several):
+        multi_start[j + 1] = multi_start[j] + count[j]
+    fill = multi_start[:-1].copy()
+    multi_box = np.empty(multi_start[several], dtype=np.int32)
+    for b in range(ix0.shape[0]):                # ascending b: each cell's boxes in ascending order
+        base = box_g[b] * cells
+        for ix in range(ix0[b], ix1[b] + 1):
+            for iy in range(iy0[b], iy1[b] + 1):
+                v = cell_box[base + ix * nyb + iy]
+                if v < -1:
+                    multi_box[fill[-2 - v]] = b
+                    fill[-2 - v] += 1
     return cell_box, multi_start, multi_box
 
 
