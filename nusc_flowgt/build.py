@@ -74,11 +74,17 @@ class BuildConfig:
         if self.codec.cname not in BLOSC_CNAMES or not 0 <= self.codec.clevel <= 9:
             raise FlowGTError(f"shard compression {self.codec.cname!r} level {self.codec.clevel}: use one of "
                               f"{', '.join(BLOSC_CNAMES)} with a level from 0 to 9")
+        names = [spec["name"] for spec in shard_arrays("point")]
+        unknown = sorted(set(self.codec.uncompressed) - set(names))
+        if unknown:
+            raise FlowGTError(f"codec.uncompressed names {', '.join(unknown)}: only per-point arrays can be stored "
+                              f"uncompressed ({', '.join(names)})")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON form (as stored in the manifest)."""
-        return {"nsweeps": int(self.nsweeps), "gt": dataclasses.asdict(self.gt),
-                "codec": dataclasses.asdict(self.codec)}
+        codec = dataclasses.asdict(self.codec)
+        codec["uncompressed"] = list(codec["uncompressed"])
+        return {"nsweeps": int(self.nsweeps), "gt": dataclasses.asdict(self.gt), "codec": codec}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "BuildConfig":

@@ -78,6 +78,22 @@ SHUFFLE_BY_ARRAY: Final[dict[str, str]] = {
     "segment": "bitshuffle", "flow_valid": "noshuffle", "flow": "noshuffle"}
 #: Accepted ``ShardCodec.shuffle_policy`` values.
 SHUFFLE_POLICIES: Final[tuple[str, ...]] = ("by-array", "by-size")
+#: Arrays a shard stores uncompressed by default: the float32 coordinates. Their low mantissa bytes
+#: are noise (every sweep but the keyframe is moved to W), so Blosc-lz4 with byte shuffle takes only
+#: about a fifth of their bytes away, at about a ninth of a build's CPU time and a decompression at
+#: every read (bench/bench_build.py). Shards stay under 0.75x the input bytes (the issue-3 budget).
+UNCOMPRESSED_ARRAYS: Final[tuple[str, ...]] = ("xyz",)
+
+
+class _Uncompressed:
+    """The chunk "encoder" of an uncompressed array: its bytes as they lie (``encode`` returns a
+    ``uint8`` view, no copy); ``clevel`` 0 as numcodecs' ``Blosc`` has it."""
+
+    clevel: Final[int] = 0
+
+    @staticmethod
+    def encode(block: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(block).reshape(-1).view(np.uint8)
 
 
 @dataclass(frozen=True)
@@ -92,6 +108,8 @@ class ShardCodec:
         shuffle_policy: Blosc shuffle filter of each array: ``"by-array"`` (:data:`SHUFFLE_BY_ARRAY`
             for the per-point arrays, else ``"by-size"``) or ``"by-size"`` (byte shuffle for
             multi-byte types, bit shuffle for 1-byte types).
+        uncompressed: arrays stored without Blosc (zarr codec ``bytes`` alone), default
+            :data:`UNCOMPRESSED_ARRAYS`; ``()`` compresses every array.
     """
 
     point_chunk: int = 1 << 17
@@ -99,10 +117,12 @@ class ShardCodec:
     cname: str = "lz4"
     clevel: int = 5
     shuffle_policy: str = "by-array"
+    uncompressed: tuple[str, ...] = UNCOMPRESSED_ARRAYS
 
     def __post_init__(self) -> None:
         if self.shuffle_policy not in SHUFFLE_POLICIES:
             raise FlowGTError(f"shard shuffle policy {self.shuffle_policy!r}: use one of {', '.join(SHUFFLE_POLICIES)}")
+        object.__setattr__(self, "uncompressed", tuple(self.uncompressed))  # a list when read from JSON
 
     def shuffle(self, dtype: np.dtype, name: str | None = None) -> str:
         """Blosc shuffle of array ``name`` of type ``dtype`` (``shuffle``, ``bitshuffle`` or ``noshuffle``)."""
@@ -111,15 +131,20 @@ class ShardCodec:
         return "bitshuffle" if np.dtype(dtype).itemsize == 1 else "shuffle"
 
     def zarr_codec(self, dtype: np.dtype, name: str | None = None) -> Any:
-        """The zarr ``BloscCodec`` recorded in an array's metadata."""
+        """The zarr ``BloscCodec`` recorded in an array's metadata; None for an uncompressed array."""
         from zarr.codecs import BloscCodec
 
+        if name in self.uncompressed:
+            return None
         return BloscCodec(cname=self.cname, clevel=self.clevel, shuffle=self.shuffle(dtype, name))
 
     def encoder(self, dtype: np.dtype, name: str | None = None) -> Any:
-        """The numcodecs ``Blosc`` that produces the same chunk bytes zarr's ``BloscCodec`` decodes."""
+        """The numcodecs ``Blosc`` that produces the same chunk bytes zarr's ``BloscCodec`` decodes
+        (:class:`_Uncompressed` for an uncompressed array)."""
         from numcodecs import Blosc
 
+        if name in self.uncompressed:
+            return _Uncompressed()
         mode = {"bitshuffle": Blosc.BITSHUFFLE, "shuffle": Blosc.SHUFFLE, "noshuffle": Blosc.NOSHUFFLE}
         return Blosc(cname=self.cname, clevel=self.clevel, shuffle=mode[self.shuffle(dtype, name)], blocksize=0)
 
@@ -284,7 +309,7 @@ class ZipZarrWriter:
         import zarr
         import zarr.storage
 
-        kind = json.dumps([[name, list(shape[1:]), list(chunks), dtype, repr(fill), codec.to_dict()]
+        kind = json.dumps([[name, list(shape[1:]), list(chunks), dtype, repr(fill), codec and codec.to_dict()]
                            for name, (shape, chunks, dtype, fill, codec) in arrays.items()], sort_keys=True)
         docs = _ZARR_DOCS.get(kind)
         if docs is None:
@@ -311,6 +336,10 @@ class ZipZarrWriter:
 
     def abort(self) -> None:
         self._raw.close()
+
+
+#: Leading bytes of an uncompressed chunk tested before the whole chunk is scanned for all zeros.
+_FILL_PROBE_BYTES: Final[int] = 4096
 
 
 class _ChunkStream:
@@ -373,9 +402,13 @@ class _ChunkStream:
 
     def _write(self, block: np.ndarray) -> None:
         # Skip a chunk that is all fill value (the fill is 0 / False: compare the bytes, so -0.0 is kept).
-        # Compressed, such a chunk is tiny (lz4 packs zeros about 255:1), so only tiny ones are scanned.
+        # Compressed, such a chunk is tiny (lz4 packs zeros about 255:1), so only tiny ones are scanned;
+        # uncompressed, only one whose first bytes are all 0.
         data = self.encoder.encode(block)
-        maybe_fill = self.encoder.clevel == 0 or len(data) * 64 <= block.nbytes
+        if self.encoder.clevel == 0:
+            maybe_fill = not block.reshape(-1).view(np.uint8)[:_FILL_PROBE_BYTES].any()
+        else:
+            maybe_fill = len(data) * 64 <= block.nbytes
         if not maybe_fill or block.view(np.uint8).any():
             self.out.put(f"{self.name}/c/{self.n_chunks}{self.suffix}", data)
         self.n_chunks += 1
@@ -627,16 +660,18 @@ def read_shard_index(path: Path | str) -> dict[str, Any]:
 _ALL_ROWS: Final[int] = 1 << 62
 
 
-#: The codec pipeline :class:`ShardFile` decodes itself (what :class:`ShardWriter` writes).
-_FAST_CODECS: Final[tuple[str, ...]] = ("bytes", "blosc")
+#: The codec pipelines :class:`ShardFile` decodes itself (what :class:`ShardWriter` writes).
+_FAST_CODECS: Final[tuple[tuple[str, ...], ...]] = (("bytes", "blosc"), ("bytes",))
 
 
 class ShardFile:
     """Rows of a shard's arrays, read straight from the zip: the chunk entries are located once, CRC-checked
-    and Blosc-decoded here, without zarr's per-read machinery (about 4x faster for one sample).
+    and Blosc-decoded (or taken as they are) here, without zarr's per-read machinery (about 4x faster
+    for one sample).
 
     Only the layout :class:`ShardWriter` writes is decoded here (Zarr v3, C order, chunked along axis 0
-    only, ``bytes`` little-endian + ``blosc`` codecs, default ``c/`` chunk keys, STORED zip entries);
+    only, ``bytes`` little-endian + ``blosc`` codecs or ``bytes`` alone, default ``c/`` chunk keys, STORED
+    zip entries);
     :meth:`open` falls back to zarr for anything else. The last decoded chunk of each array is kept,
     so reading the samples of a shard in order decodes each chunk once.
 
@@ -660,6 +695,7 @@ class ShardFile:
             raise
         self._starts: dict[str, int] = {}
         self._meta: dict[str, tuple[tuple[int, ...], int, np.dtype, Any]] = {}
+        self._blosc: dict[str, bool] = {}
         self._last: dict[str, tuple[int, np.ndarray]] = {}
         self._attrs: dict[str, Any] | None = None
 
@@ -718,13 +754,14 @@ class ShardFile:
             chunks = tuple(int(d) for d in doc["chunk_grid"]["configuration"]["chunk_shape"])
             codecs = doc.get("codecs", [])
             if (doc.get("node_type") != "array" or doc["chunk_grid"].get("name") != "regular"
-                    or chunks[1:] != shape[1:] or [c.get("name") for c in codecs] != list(_FAST_CODECS)
+                    or chunks[1:] != shape[1:] or tuple(c.get("name") for c in codecs) not in _FAST_CODECS
                     or codecs[0].get("configuration", {}).get("endian", "little") != "little"
                     or doc.get("chunk_key_encoding") != {"name": "default", "configuration": {"separator": "/"}}
                     or doc.get("storage_transformers")):
                 raise ValueError(f"{self.path}: array {name} has a layout this reader does not decode")
             dtype = np.dtype(doc["data_type"]).newbyteorder("<")
             self._meta[name] = (shape, chunks[0], dtype, doc.get("fill_value", 0))
+            self._blosc[name] = len(codecs) == 2
         return self._meta[name]
 
     def _chunk(self, name: str, c: int) -> np.ndarray:
@@ -735,10 +772,12 @@ class ShardFile:
         raw = self._bytes(f"{name}/c/{c}" + "/0" * (len(shape) - 1))
         if raw is None:                          # never written: all fill value
             arr = np.full((rows,) + shape[1:], fill, dtype=dtype)
-        else:
+        elif self._blosc[name]:
             from numcodecs import blosc
 
             arr = np.frombuffer(blosc.decompress(raw), dtype=dtype).reshape((rows,) + shape[1:])
+        else:
+            arr = np.frombuffer(raw, dtype=dtype).reshape((rows,) + shape[1:])
         self._last[name] = (c, arr)
         return arr
 

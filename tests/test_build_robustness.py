@@ -20,7 +20,7 @@ from _build_support import SPLITS, VERSION, cached_build, materialize, mirror_da
 
 from nusc_flowgt.build import BuildConfig, BuildProgress, build_infos
 from nusc_flowgt.errors import FlowGTError
-from nusc_flowgt.io import BuildReader
+from nusc_flowgt.io import BuildReader, ShardCodec
 from nusc_flowgt.schema import file_digest, validate_build
 
 
@@ -146,6 +146,15 @@ def test_out_with_another_config_is_refused_untouched(tmp_path: Path, ref: Path,
         with pytest.raises(FlowGTError, match="another config.*nsweeps"):
             build_infos(synthetic_mini, VERSION, out, splits=list(SPLITS), **kwargs)
     assert tree_digest(out) == before
+
+
+def test_a_config_round_trips_through_json_and_bad_codec_names_are_refused() -> None:
+    config = BuildConfig(codec=ShardCodec(uncompressed=("xyz", "flow")))
+    back = BuildConfig.from_dict(json.loads(json.dumps(config.to_dict())))
+    assert back == config and back.sha256() == config.sha256() and back.codec.uncompressed == ("xyz", "flow")
+    assert BuildConfig().to_dict()["codec"]["uncompressed"] == ["xyz"]
+    with pytest.raises(FlowGTError, match="uncompressed names boxes.*per-point"):
+        BuildConfig(codec=ShardCodec(uncompressed=("xyz", "boxes")))
 
 
 def test_out_that_is_not_a_build_is_refused(tmp_path: Path, synthetic_mini: Path) -> None:

@@ -28,7 +28,8 @@ from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import make_transform, quat_from_yaw, quat_to_rotmat
 from nusc_flowgt.gt import GTConfig, Track, assign_points_to_boxes, compute_sample_gt, point_flows
 from nusc_flowgt.gt.labels import FLOW_NOISE, MAX_GROUPS, TIE_TOLERANCE_M, _flow_table
-from nusc_flowgt.io import SHUFFLE_BY_ARRAY, ShardCodec, ShardWriter, time_lag_seconds
+from nusc_flowgt.io import (_ALL_ROWS, SHUFFLE_BY_ARRAY, UNCOMPRESSED_ARRAYS, ShardCodec, ShardFile, ShardWriter,
+                            time_lag_seconds)
 from nusc_flowgt.schema import array_shape, shard_arrays, file_digest
 
 
@@ -342,9 +343,11 @@ def _write_shard(path: Path, samples: int, codec: ShardCodec) -> tuple[str, list
     return w.finish(), rows
 
 
-@pytest.mark.parametrize("policy", ["by-array", "by-size"])
-def test_shard_metadata_is_zarrs_own_and_the_digest_is_the_files(tmp_path: Path, policy: str) -> None:
-    codec = ShardCodec(point_chunk=256, instance_chunk=4, shuffle_policy=policy)
+@pytest.mark.parametrize(("policy", "uncompressed"), [("by-array", UNCOMPRESSED_ARRAYS), ("by-size", ()),
+                                                      ("by-array", ("xyz", "flow"))])
+def test_shard_metadata_is_zarrs_own_and_the_digest_is_the_files(tmp_path: Path, policy: str,
+                                                                 uncompressed: tuple[str, ...]) -> None:
+    codec = ShardCodec(point_chunk=256, instance_chunk=4, shuffle_policy=policy, uncompressed=uncompressed)
     for samples in (2, 5):                                          # two lengths: the second reuses the cache
         path = tmp_path / f"s{samples}.zarr.zip"
         digest, rows = _write_shard(path, samples, codec)
@@ -359,10 +362,45 @@ def test_shard_metadata_is_zarrs_own_and_the_digest_is_the_files(tmp_path: Path,
                              fill_value=arr.fill_value)
         assert set(docs) == set(store) and all(docs[key] == store[key].to_bytes() for key in docs)
         for name in ("xyz", "intensity", "instance", "flow"):
-            assert g[name][...].tobytes() == np.concatenate([r[name] for r in rows]).tobytes()
-            shuffle = json.loads(docs[f"{name}/zarr.json"])["codecs"][1]["configuration"]["shuffle"]
+            want = np.concatenate([r[name] for r in rows])
+            assert g[name][...].tobytes() == want.tobytes()
+            reader = ShardFile(path)                                # our own decoder, either pipeline
+            assert reader.rows(name, 0, _ALL_ROWS).tobytes() == want.tobytes()
+            reader.close()
+            codecs = json.loads(docs[f"{name}/zarr.json"])["codecs"]
+            if name in uncompressed:                                # the chunks are the raw rows
+                assert [c["name"] for c in codecs] == ["bytes"]
+                with zipfile.ZipFile(path) as zf:
+                    assert zf.read(f"{name}/c/0" + "/0" * (want.ndim - 1)) == want[:256].tobytes()
+                continue
+            assert [c["name"] for c in codecs] == ["bytes", "blosc"]
             by_size = "bitshuffle" if np.dtype(rows[0][name].dtype).itemsize == 1 else "shuffle"
-            assert shuffle == (SHUFFLE_BY_ARRAY[name] if policy == "by-array" else by_size)
+            assert codecs[1]["configuration"]["shuffle"] == (SHUFFLE_BY_ARRAY[name] if policy == "by-array" else by_size)
+
+
+def test_an_all_zero_uncompressed_chunk_is_not_written_and_a_late_nonzero_byte_is_kept(tmp_path: Path) -> None:
+    k, chunk = 2, 1024                                              # 12 kB xyz chunks: past the 4 kB probe
+    codec = ShardCodec(point_chunk=chunk, instance_chunk=4, uncompressed=("xyz", "flow"))
+    w = ShardWriter(tmp_path / "z.zarr.zip", k, codec, {"scene_name": "s", "nsweeps": k})
+    n = 3 * chunk
+    pts = {"xyz": np.zeros((n, 3), np.float32), "intensity": np.ones(n, np.float32),
+           "sweep_index": np.zeros(n, np.uint8), "instance": np.full(n, -1, np.int16),
+           "segment": np.zeros(n, np.uint8), "flow_valid": np.ones(n, bool), "flow": np.zeros((n, 3), np.float32)}
+    pts["xyz"][chunk + chunk - 1, 2] = 5.0                          # chunk 1: only its very last value
+    pts["flow"][2 * chunk:] = -0.0                                  # chunk 2: -0.0 is not the fill value 0
+    inst = {s["name"]: np.zeros(array_shape(s, {"I": 0, "K": k}), s["dtype"]) for s in shard_arrays("instance")}
+    w.add_sample("t", pts, inst, np.array([n]), time_lag_seconds(10, np.array([10])), 0)
+    w.finish()
+    with zipfile.ZipFile(tmp_path / "z.zarr.zip") as zf:
+        names = set(zf.namelist())
+    assert {"xyz/c/1/0"} == {f"xyz/c/{c}/0" for c in range(3)} & names
+    assert {"flow/c/2/0"} == {f"flow/c/{c}/0" for c in range(3)} & names
+    g = zarr.open_group(zarr.storage.ZipStore(tmp_path / "z.zarr.zip", mode="r"), mode="r")
+    for name in ("xyz", "flow"):
+        assert g[name][...].tobytes() == pts[name].tobytes()
+        reader = ShardFile(tmp_path / "z.zarr.zip")
+        assert reader.rows(name, 0, _ALL_ROWS).tobytes() == pts[name].tobytes()
+        reader.close()
 
 
 def test_unknown_shuffle_policy_is_refused() -> None:
