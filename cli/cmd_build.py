@@ -41,14 +41,19 @@ def _build_infos_cmd(
     dynamic_threshold: Optional[float] = typer.Option(None, "--dynamic-threshold", help="Metres of center "
                                                       "displacement over the window above which an object is "
                                                       "dynamic (default 0.5)."),
+    compress_xyz: bool = typer.Option(False, "--compress-xyz", help="Blosc-compress the point coordinates too "
+                                      "(stored uncompressed by default): shards about a fifth smaller, "
+                                      "builds about a ninth slower, reads slower."),
 ) -> None:
     """Build Parquet infos, per-scene Zarr shards (points in W + per-point GT + per-sweep motions) and a manifest."""
     from nusc_flowgt.build import BuildConfig, BuildProgress, build_infos
     from nusc_flowgt.gt import GTConfig
+    from nusc_flowgt.io import ShardCodec
 
     overrides = {k: v for k, v in (("interp", interp), ("outside", outside), ("box_margin", box_margin),
                                    ("dynamic_threshold", dynamic_threshold)) if v is not None}
-    config = BuildConfig(nsweeps=nsweeps, gt=dataclasses.replace(GTConfig(), **overrides))
+    codec = ShardCodec(uncompressed=()) if compress_xyz else ShardCodec()
+    config = BuildConfig(nsweeps=nsweeps, gt=dataclasses.replace(GTConfig(), **overrides), codec=codec)
     with progress_bar() as bar:
         tasks: dict[str, int] = {}
 
