@@ -73,6 +73,13 @@ def _build_infos_cmd(
                       f"shards {c['shard_bytes'] / 1e6:.1f} MB = {ratio:.2f}x the input .pcd.bin bytes -> {out}")
 
 
+def _codec_text(codec: dict) -> str:
+    """One line for a manifest's ``config.codec``: the Blosc settings and the arrays stored uncompressed."""
+    raw = codec.get("uncompressed", [])  # absent in builds from before the option: all compressed
+    return (f"Blosc {codec['cname']} level {codec['clevel']}, shuffle {codec['shuffle_policy']}; uncompressed: "
+            f"{', '.join(raw) if raw else 'none'}; {codec['point_chunk']:,} points per chunk")
+
+
 def _validate_cmd(out: Path = typer.Argument(..., help="Build folder (holds manifest.json).")) -> None:
     """Check a build against data_schema/ and its manifest's checksums and counts (exit 1 on problems)."""
     from nusc_flowgt.schema import validate_build
@@ -114,7 +121,8 @@ def _inspect_cmd(out: Path = typer.Argument(..., help="Build folder."),
                  ("scenes / samples", f"{c['scenes']} / {c['samples']}"),
                  ("points", f"{c['points']:,} ({c['dropped_nan_points']} non-finite dropped)"),
                  ("skipped samples", str(c["skipped_samples"])),
-                 ("shard bytes", f"{c['shard_bytes'] / 1e6:.1f} MB ({ratio:.2f}x the input .pcd.bin bytes)")):
+                 ("shard bytes", f"{c['shard_bytes'] / 1e6:.1f} MB ({ratio:.2f}x the input .pcd.bin bytes)"),
+                 ("codec", _codec_text(m["config"]["codec"]))):
         head.add_row(k, v)
     out_console.print(head)
 

@@ -88,8 +88,10 @@ class BuildConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "BuildConfig":
-        """Inverse of :meth:`to_dict`."""
-        return cls(nsweeps=int(d["nsweeps"]), gt=GTConfig(**d["gt"]), codec=ShardCodec(**d["codec"]))
+        """Inverse of :meth:`to_dict`. A codec without ``uncompressed`` (builds from before that option)
+        compressed every array."""
+        codec = {"uncompressed": (), **d["codec"]}
+        return cls(nsweeps=int(d["nsweeps"]), gt=GTConfig(**d["gt"]), codec=ShardCodec(**codec))
 
     def sha256(self) -> str:
         """sha256 of :meth:`to_dict` as canonical JSON."""

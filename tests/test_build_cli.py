@@ -98,6 +98,7 @@ def test_inspect_summary_and_sample(tmp_path_factory: pytest.TempPathFactory, sy
     summary = build_summary(ref)
     m = summary["manifest"]
     assert f"{m['counts']['samples']}" in text and "by class" in text and "sweeps per sample" in text
+    assert "Blosc lz4 level 5" in text and "uncompressed: xyz" in text
     for name, d in summary["classes"].items():
         if d["instances"]:
             assert name[:6] in text

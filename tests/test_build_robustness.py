@@ -153,6 +153,9 @@ def test_a_config_round_trips_through_json_and_bad_codec_names_are_refused() -> 
     back = BuildConfig.from_dict(json.loads(json.dumps(config.to_dict())))
     assert back == config and back.sha256() == config.sha256() and back.codec.uncompressed == ("xyz", "flow")
     assert BuildConfig().to_dict()["codec"]["uncompressed"] == ["xyz"]
+    older = BuildConfig().to_dict()
+    del older["codec"]["uncompressed"]                              # a manifest from before the option
+    assert BuildConfig.from_dict(older).codec.uncompressed == ()
     with pytest.raises(FlowGTError, match="uncompressed names boxes.*per-point"):
         BuildConfig(codec=ShardCodec(uncompressed=("xyz", "boxes")))
 
