@@ -7,8 +7,10 @@ Compares, per core and in one run:
   does (one ``from_file`` + 4x4 chain per sweep), ``NuScenes.get_boxes`` per sweep, boxes moved into
   the reference LiDAR frame, ``points_in_box`` per box, flow ``R p - p`` per box, the dynamic flag from
   the box centers, and one ``.npz`` per sample (target: build >= 15x faster);
-* build-infos against the **I/O floor**: read the same sweep files and write the same number of bytes
-  (the shards' bytes) with the same fsyncs (target: within 2x);
+* build-infos against the **I/O floor**: read the same sweep files the way the build reads them
+  (``read_pcd_bin``, the next sample's window prefetched while the current one is read) and write the
+  same number of bytes (the shards' bytes) with the same fsyncs (target: within 2x). Without the
+  prefetch the floor would be about a third slower (measured), and the ratio would flatter the build;
 * shard bytes against the input ``.pcd.bin`` bytes used (target: <= 0.75x, labels included).
 
 Before each timed run the input files are dropped from the page cache (``posix_fadvise DONTNEED``
@@ -48,7 +50,7 @@ sys.path.insert(0, str(ROOT))
 
 from _devkit_reference import devkit_labels  # noqa: E402  (bench/ is on sys.path when run as a script)
 from nusc_flowgt.build import BuildConfig, BuildProgress, build_infos  # noqa: E402
-from nusc_flowgt.io import advise_files  # noqa: E402
+from nusc_flowgt.io import advise_files, prefetch, read_pcd_bin  # noqa: E402
 
 TRAINVAL_SAMPLES = 34_149
 VERSION = "v1.0-mini"
@@ -84,8 +86,10 @@ def cpu_seconds() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
-def io_floor(dataroot: Path, build_out: Path, out_dir: Path) -> tuple[float, float]:
-    """Read every sweep file of every window (as the build does) and write the shards' bytes."""
+def io_floor(dataroot: Path, build_out: Path, out_dir: Path, prefetched: bool = True) -> tuple[float, float]:
+    """Read every sweep file of every window as the build does (the same reader, the next window
+    prefetched while this one is read; ``prefetched=False``: without the prefetch, as stops before 12
+    measured it) and write the shards' bytes, one shard at a time."""
     import pyarrow.parquet as pq
 
     manifest = json.loads((build_out / "manifest.json").read_text())
@@ -98,9 +102,11 @@ def io_floor(dataroot: Path, build_out: Path, out_dir: Path) -> tuple[float, flo
     out_dir.mkdir(parents=True, exist_ok=True)
     t0, c0 = time.perf_counter(), cpu_seconds()
     for shard, samples in by_shard.items():
-        for paths in samples:
+        for i, paths in enumerate(samples):
+            if prefetched and i + 1 < len(samples):
+                prefetch([dataroot / rel for rel in samples[i + 1]])
             for rel in paths:
-                np.fromfile(dataroot / rel, dtype=np.float32).reshape(-1, 5)
+                read_pcd_bin(dataroot / rel)
         tmp = out_dir / (Path(shard).name + ".tmp")
         with open(tmp, "wb") as f:
             f.write(payload[shard])
@@ -213,7 +219,7 @@ def main() -> None:
     #      pipelines alternate so that a change in the shared machine's load hits all three alike; each
     #      ratio is taken within a round and the median over the rounds is reported.
     floor_dir = work / "floor"
-    runs, ref_runs, floor_runs = [], [], []
+    runs, ref_runs, floor_runs, plain_runs = [], [], [], []
     for _ in range(reps):
         runs.append(timed_build(data, work / "build-w1", workers=1))
         shutil.rmtree(ref_dir, ignore_errors=True)
@@ -226,6 +232,9 @@ def main() -> None:
         shutil.rmtree(floor_dir, ignore_errors=True)
         drop_cache(files)
         floor_runs.append(io_floor(data, work / "build-w1", floor_dir))
+        shutil.rmtree(floor_dir, ignore_errors=True)
+        drop_cache(files)
+        plain_runs.append(io_floor(data, work / "build-w1", floor_dir, prefetched=False))
     t_build, c_build = float(np.median([r.wall for r in runs])), float(np.median([r.cpu for r in runs]))
     t_build_tables, manifest = runs[-1].tables, runs[-1].manifest
     t_ref, c_ref = float(np.median([r[0] for r in ref_runs])), float(np.median([r[1] for r in ref_runs]))
@@ -235,6 +244,7 @@ def main() -> None:
     # per-round ratios: (reference per sample) / (build per sample), (build) / (floor); wall and CPU
     speed_rounds = [(rr[0] / nr) / (br.wall / n) for br, rr in zip(runs, ref_runs)]
     floor_rounds = [br.wall / fr[0] for br, fr in zip(runs, floor_runs)]
+    plain_floor = float(np.median([br.wall / fr[0] for br, fr in zip(runs, plain_runs)]))
     speed_wall = float(np.median(speed_rounds))
     speed_cpu = float(np.median([(rr[1] / nr) / (br.cpu / n) for br, rr in zip(runs, ref_runs)]))
     floor_wall = float(np.median(floor_rounds))
@@ -272,10 +282,12 @@ def main() -> None:
     print(f"speed-up vs reference : {speed_wall:6.1f}x wall, {speed_cpu:6.1f}x CPU (target >= 15x; median of "
           f"the per-round ratios; rounds {min(speed_rounds):.1f}-{max(speed_rounds):.1f}x wall)")
     print(f"build / I/O floor     : {floor_wall:6.2f}x wall, {floor_cpu:6.1f}x CPU (target <= 2x; rounds "
-          f"{min(floor_rounds):.2f}-{max(floor_rounds):.2f}x wall; the floor mostly waits for the disk, so its CPU "
-          "time is small)")
+          f"{min(floor_rounds):.2f}-{max(floor_rounds):.2f}x wall; the floor's CPU time is the page cache's work "
+          "for its reads and writes, which the build pays too)")
     print("  per round, ms/sample wall: build " + " ".join(f"{r.wall / n * 1e3:.1f}" for r in runs)
           + " | floor " + " ".join(f"{f[0] / n * 1e3:.1f}" for f in floor_runs))
+    print(f"  against a floor that reads without the prefetch (as stops before 12 measured it): {plain_floor:.2f}x "
+          "(floor " + " ".join(f"{f[0] / n * 1e3:.1f}" for f in plain_runs) + " ms/sample)")
     print(f"shard / input bytes   : {ratio_bytes:6.3f}    (target <= 0.75; {c['shard_bytes'] / 1e6:.1f} MB / "
           f"{c['input_bytes'] / 1e6:.1f} MB)")
     print(f"peak RSS: main process {rss_main_mb:.0f} MB (devkit tables included), "

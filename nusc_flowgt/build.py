@@ -247,7 +247,11 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
     :meth:`ShardWriter.sample_buffers`); the returned per-point arrays are then leading rows of them.
     """
     W_T_sweep = plan.W_T_sweep(sample)
-    paths = [dataroot / rel for rel in plan.window_files(sample)]
+    rot32 = W_T_sweep[:, :3, :3].astype(np.float32)                 # (S, 3, 3) W_R_sweep, as sweep_to_W takes it
+    trans32 = W_T_sweep[:, :3, 3].astype(np.float32)                # (S, 3)
+    identity = np.all(W_T_sweep == np.eye(4), axis=(1, 2))          # (S,) exactly the identity (the keyframe)
+    root = os.fspath(dataroot)
+    paths = [os.path.join(root, rel) for rel in plan.window_files(sample)]
     rows = [os.stat(path).st_size // PCD_BIN_POINT_BYTES for path in paths]
     total = int(sum(rows))
     if buffers is not None:
@@ -258,13 +262,12 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
     xyz, intensity, sweep_index = out["xyz"], out["intensity"], out["sweep_index"]
     counts = []
     start = 0
-    for k, (path, n_rows, t) in enumerate(zip(paths, rows, W_T_sweep)):
+    for k, (path, n_rows) in enumerate(zip(paths, rows)):
         # Each sweep is moved to W right after it is read, while its rows are still in the CPU cache.
         raw = read_pcd_bin(path)
         if raw.shape[0] != n_rows:
             raise FlowGTError(f"{path} changed size while the build was reading it; rerun with --resume")
-        kept = sweep_to_W(raw, t[:3, :3].astype(np.float32), t[:3, 3].astype(np.float32),
-                          bool(np.array_equal(t, np.eye(4))), xyz[start:], intensity[start:])
+        kept = sweep_to_W(raw, rot32[k], trans32[k], bool(identity[k]), xyz[start:], intensity[start:])
         sweep_index[start:start + kept] = k
         counts.append(kept)
         start += kept
@@ -345,7 +348,7 @@ def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -
         boxes = scene_sweep_boxes(plan, config.gt)
         for i, sample in enumerate(todo):
             if i + 1 < len(todo):  # the disk reads the next window while this one is computed
-                prefetch([dataroot / rel for rel in plan.window_files(todo[i + 1])])
+                prefetch([os.path.join(job.dataroot, rel) for rel in plan.window_files(todo[i + 1])])
             arrs = compute_sample_arrays(dataroot, plan, sample, config, boxes, writer.sample_buffers)
             writer.add_sample(sample.token, arrs.points, arrs.instances, arrs.sweep_num_points,
                               arrs.sweep_time_lag, arrs.num_dropped_points)

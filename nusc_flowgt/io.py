@@ -15,6 +15,7 @@ import shutil
 import struct
 import zipfile
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -37,7 +38,7 @@ def read_pcd_bin(path: Path | str) -> NDArrayF32:
     return np.fromfile(path, dtype=np.float32).reshape(-1, PCD_BIN_FIELDS)
 
 
-def advise_files(paths: list[Path], advice: int, datasync: bool = False) -> None:
+def advise_files(paths: Sequence[str | os.PathLike[str]], advice: int, datasync: bool = False) -> None:
     """``posix_fadvise(advice)`` on whole files (after ``fdatasync`` with ``datasync``); a no-op where
     unsupported, and files that cannot be opened or advised are skipped."""
     if not hasattr(os, "posix_fadvise"):
@@ -57,7 +58,7 @@ def advise_files(paths: list[Path], advice: int, datasync: bool = False) -> None
             os.close(fd)
 
 
-def prefetch(paths: list[Path]) -> None:
+def prefetch(paths: Sequence[str | os.PathLike[str]]) -> None:
     """Ask the OS to start reading files into the page cache now (``POSIX_FADV_WILLNEED``), so that
     reading them later does not wait for the disk."""
     if hasattr(os, "POSIX_FADV_WILLNEED"):
