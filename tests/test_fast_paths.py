@@ -375,7 +375,8 @@ def test_shard_metadata_is_zarrs_own_and_the_digest_is_the_files(tmp_path: Path,
                 continue
             assert [c["name"] for c in codecs] == ["bytes", "blosc"]
             by_size = "bitshuffle" if np.dtype(rows[0][name].dtype).itemsize == 1 else "shuffle"
-            assert codecs[1]["configuration"]["shuffle"] == (SHUFFLE_BY_ARRAY[name] if policy == "by-array" else by_size)
+            want_shuffle = SHUFFLE_BY_ARRAY[name] if policy == "by-array" else by_size
+            assert codecs[1]["configuration"]["shuffle"] == want_shuffle
 
 
 def test_an_all_zero_uncompressed_chunk_is_not_written_and_a_late_nonzero_byte_is_kept(tmp_path: Path) -> None:
