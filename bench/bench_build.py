@@ -276,7 +276,8 @@ def main() -> None:
     print(f"I/O floor             {per_floor * 1e3:9.1f} {c_floor / n * 1e3:9.1f}")
     print(f"  of which GT math    {'':9s} {c_gt / n * 1e3:9.1f}   (nusc_flowgt.gt.compute_sample_gt)")
     print(f"build-infos, 2 workers: {t_build2 / n * 1e3:.1f} ms/sample wall (speed-up {t_build / t_build2:.2f}x; "
-          f"{os.cpu_count()} cores, shared; {len(nusc.scene)} scenes)")
+          f"{os.cpu_count()} cores, shared; {len(nusc.scene)} scenes, one per worker, so the worker start-up below "
+          "weighs heavily: bench_scale.py measures scaling on more scenes)")
     print(f"  first sample done after {first2:.2f} s with 2 worker processes ({first1:.2f} s in-process): "
           "worker start-up, paid once per build")
     print(f"speed-up vs reference : {speed_wall:6.1f}x wall, {speed_cpu:6.1f}x CPU (target >= 15x; median of "
