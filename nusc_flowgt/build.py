@@ -234,6 +234,13 @@ class SampleArrays:
     num_dropped_points: int
 
 
+def window_paths(dataroot: Path | str, plan: ScenePlan, sample: SamplePlan) -> list[str]:
+    """The ``S`` files of a sample's window under ``dataroot`` (index k = k steps back), as plain strings
+    (cheaper than ``Path`` objects on the per-sample path)."""
+    root = os.fspath(dataroot)
+    return [os.path.join(root, rel) for rel in plan.window_files(sample)]
+
+
 def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, config: BuildConfig,
                           scene_boxes: SweepBoxes | None = None,
                           buffers: Callable[[int], dict[str, np.ndarray]] | None = None) -> SampleArrays:
@@ -250,8 +257,7 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
     rot32 = W_T_sweep[:, :3, :3].astype(np.float32)                 # (S, 3, 3) W_R_sweep, as sweep_to_W takes it
     trans32 = W_T_sweep[:, :3, 3].astype(np.float32)                # (S, 3)
     identity = np.all(W_T_sweep == np.eye(4), axis=(1, 2))          # (S,) exactly the identity (the keyframe)
-    root = os.fspath(dataroot)
-    paths = [os.path.join(root, rel) for rel in plan.window_files(sample)]
+    paths = window_paths(dataroot, plan, sample)
     rows = [os.stat(path).st_size // PCD_BIN_POINT_BYTES for path in paths]
     total = int(sum(rows))
     if buffers is not None:
@@ -348,7 +354,7 @@ def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -
         boxes = scene_sweep_boxes(plan, config.gt)
         for i, sample in enumerate(todo):
             if i + 1 < len(todo):  # the disk reads the next window while this one is computed
-                prefetch([os.path.join(job.dataroot, rel) for rel in plan.window_files(todo[i + 1])])
+                prefetch(window_paths(dataroot, plan, todo[i + 1]))
             arrs = compute_sample_arrays(dataroot, plan, sample, config, boxes, writer.sample_buffers)
             writer.add_sample(sample.token, arrs.points, arrs.instances, arrs.sweep_num_points,
                               arrs.sweep_time_lag, arrs.num_dropped_points)
