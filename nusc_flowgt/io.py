@@ -32,7 +32,6 @@ from nusc_flowgt.schema import (MANIFEST_NAME, SCHEMA_VERSION, SHARD_FORMAT, arr
                                 shard_arrays)
 
 
-
 def read_pcd_bin(path: Path | str) -> NDArrayF32:
     """``(n, 5)`` float32 ``x, y, z, intensity, ring`` of a nuScenes LiDAR ``.pcd.bin`` (sensor frame)."""
     return np.fromfile(path, dtype=np.float32).reshape(-1, PCD_BIN_FIELDS)
