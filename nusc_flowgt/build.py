@@ -10,7 +10,7 @@ Steps (DESIGN.md section 4):
 4. Build one shard per scene, as one task per scene (:mod:`nusc_flowgt.executor`: in this process,
    in local worker processes, or as Ray tasks on a cluster); a task gets one scene plan and streams
    sample by sample: load the window's sweeps, drop non-finite points, move them to
-   W, compute the GT (:func:`nusc_flowgt.gt.compute_sample_gt`), append to the shard. Each shard is
+   W, compute the GT (:func:`nusc_flowgt.gt.plan_sample_gt`, then per point), append to the shard. Each shard is
    written under a temporary name and renamed when complete; a journal records finished shards with
    their digest (``xxh3_128``) so ``resume`` skips them (after checking the checksum).
 5. Write ``infos/<split>.parquet`` and, last, ``manifest.json``.
@@ -30,13 +30,14 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 
 from nusc_flowgt import __version__
 from nusc_flowgt.constants import PCD_BIN_POINT_BYTES
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.executor import ExecutorConfig, emit, run_tasks
-from nusc_flowgt.gt import GTConfig, PackedTracks, SweepBoxes, compute_sample_gt
+from nusc_flowgt.gt import GTConfig, PackedTracks, SweepBoxes, plan_sample_gt
 from nusc_flowgt.gt._kernels import sweep_to_W
 from nusc_flowgt.io import (ShardCodec, ShardWriter, prefetch, read_pcd_bin, read_shard_index, remove_path,
                             time_lag_seconds, write_atomic, write_parquet_atomic)
@@ -241,9 +242,25 @@ def window_paths(dataroot: Path | str, plan: ScenePlan, sample: SamplePlan) -> l
     return [os.path.join(root, rel) for rel in plan.window_files(sample)]
 
 
+class WorkBuffers:
+    """Work arrays of :func:`compute_sample_arrays`, kept from sample to sample (a new array per sample
+    costs its page faults again each time)."""
+
+    def __init__(self) -> None:
+        self._entries = np.empty(0, dtype=np.int32)
+
+    def entries(self, rows: int) -> npt.NDArray[np.int32]:
+        """``(>= rows,)`` int32 for the cell entries of one sweep (:func:`~nusc_flowgt.gt._kernels.sweep_to_W`;
+        contents undefined)."""
+        if self._entries.shape[0] < rows:
+            self._entries = np.empty(rows, dtype=np.int32)
+        return self._entries
+
+
 def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, config: BuildConfig,
                           scene_boxes: SweepBoxes | None = None,
-                          buffers: Callable[[int], dict[str, np.ndarray]] | None = None) -> SampleArrays:
+                          buffers: Callable[[int], dict[str, np.ndarray]] | None = None,
+                          work: WorkBuffers | None = None) -> SampleArrays:
     """Load a sample's window, drop non-finite points, move every sweep to W and compute its GT.
 
     Points are ordered sweep 0 (keyframe) first, each sweep in file order. The GT is computed on the
@@ -252,7 +269,17 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
     (:func:`scene_sweep_boxes`, once per scene), or None to interpolate them here. ``buffers``: given
     a number of rows, ``(rows, ...)`` arrays to write the per-point arrays into (e.g.
     :meth:`ShardWriter.sample_buffers`); the returned per-point arrays are then leading rows of them.
+    ``work``: work arrays to reuse (new ones if None).
     """
+    inst = sample.instances
+    if inst.size > MAX_INSTANCES_PER_SAMPLE:
+        raise FlowGTError(f"sample {sample.token} has {inst.size} instances, more than the shard's int16 "
+                          f"instance index holds ({MAX_INSTANCES_PER_SAMPLE})")
+    annotated = sample.annotated
+    sweep_times = plan.sweep_times_of(sample)
+    tracks = scene_boxes.take(inst, sample.window) if scene_boxes is not None else [plan.tracks[i] for i in inst]
+    # The boxes' part of the GT first: each sweep's points then find their candidate boxes as they are moved to W.
+    labeler = plan_sample_gt(sweep_times, plan.global_T_W(sample), tracks, annotated, plan.nsweeps, config.gt)
     W_T_sweep = plan.W_T_sweep(sample)
     rot32 = W_T_sweep[:, :3, :3].astype(np.float32)                 # (S, 3, 3) W_R_sweep, as sweep_to_W takes it
     trans32 = W_T_sweep[:, :3, 3].astype(np.float32)                # (S, 3)
@@ -266,29 +293,26 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
         out = {spec["name"]: np.empty(array_shape(spec, {"N": total, "K": plan.nsweeps}), spec["dtype"])
                for spec in shard_arrays("point")}
     xyz, intensity, sweep_index = out["xyz"], out["intensity"], out["sweep_index"]
+    entries = (work if work is not None else WorkBuffers()).entries(max(rows, default=0))
+    labels = (out["instance"], out["segment"], out["flow"], out["flow_valid"])
+    box_points = labeler.new_counts()
     counts = []
     start = 0
     for k, (path, n_rows) in enumerate(zip(paths, rows)):
-        # Each sweep is moved to W right after it is read, while its rows are still in the CPU cache.
+        # Each sweep is moved to W right after it is read (while its rows are in the CPU cache), then labelled.
         raw = read_pcd_bin(path)
         if raw.shape[0] != n_rows:
             raise FlowGTError(f"{path} changed size while the build was reading it; rerun with --resume")
-        kept = sweep_to_W(raw, rot32[k], trans32[k], bool(identity[k]), xyz[start:], intensity[start:])
-        sweep_index[start:start + kept] = k
+        kept = sweep_to_W(raw, rot32[k], trans32[k], bool(identity[k]), *labeler.sweep_cells(k), xyz[start:],
+                          intensity[start:], entries)
+        end = start + kept
+        labeler.label_into(xyz[start:end], entries[:kept], tuple(a[start:end] for a in labels), box_points)
+        sweep_index[start:end] = k
         counts.append(kept)
-        start += kept
+        start = end
     dropped = total - start  # rows with a NaN / inf x, y, z or intensity (the ring column is unused)
     points = {name: a[:start] for name, a in out.items()}
-    inst = sample.instances
-    if inst.size > MAX_INSTANCES_PER_SAMPLE:
-        raise FlowGTError(f"sample {sample.token} has {inst.size} instances, more than the shard's int16 "
-                          f"instance index holds ({MAX_INSTANCES_PER_SAMPLE})")
-    annotated = sample.annotated
-    sweep_times = plan.sweep_times_of(sample)
-    tracks = scene_boxes.take(inst, sample.window) if scene_boxes is not None else [plan.tracks[i] for i in inst]
-    gt = compute_sample_gt(points["xyz"], points["sweep_index"], sweep_times, plan.global_T_W(sample), tracks, annotated,
-                           plan.nsweeps, config.gt,
-                           out=(points["instance"], points["segment"], points["flow"], points["flow_valid"]))
+    gt = labeler.result(tuple(a[:start] for a in labels), box_points)
     num_points = gt.num_points
     return SampleArrays(
         points=points,
@@ -352,10 +376,11 @@ def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -
     try:
         todo = [s for s in plan.samples if s.token not in skip]
         boxes = scene_sweep_boxes(plan, config.gt)
+        work = WorkBuffers()
         for i, sample in enumerate(todo):
             if i + 1 < len(todo):  # the disk reads the next window while this one is computed
                 prefetch(window_paths(dataroot, plan, todo[i + 1]))
-            arrs = compute_sample_arrays(dataroot, plan, sample, config, boxes, writer.sample_buffers)
+            arrs = compute_sample_arrays(dataroot, plan, sample, config, boxes, writer.sample_buffers, work)
             writer.add_sample(sample.token, arrs.points, arrs.instances, arrs.sweep_num_points,
                               arrs.sweep_time_lag, arrs.num_dropped_points)
             n += 1

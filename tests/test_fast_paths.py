@@ -23,10 +23,11 @@ import zarr
 import zarr.storage
 from pyquaternion import Quaternion
 
-from nusc_flowgt.gt._kernels import sweep_to_W
+from nusc_flowgt.gt._kernels import SWEEP_BLOCK_ROWS, sweep_to_W
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import make_transform, quat_from_yaw, quat_to_rotmat
-from nusc_flowgt.gt import GTConfig, Track, assign_points_to_boxes, compute_sample_gt, point_flows
+from nusc_flowgt.gt import (GTConfig, LabelPlan, Track, assign_points_to_boxes, compute_sample_gt, plan_sample_gt,
+                            point_flows)
 from nusc_flowgt.gt.labels import FLOW_NOISE, MAX_GROUPS, TIE_TOLERANCE_M, _flow_table
 from nusc_flowgt.io import (_ALL_ROWS, SHUFFLE_BY_ARRAY, UNCOMPRESSED_ARRAYS, ShardCodec, ShardFile, ShardWriter,
                             time_lag_seconds)
@@ -291,12 +292,20 @@ def test_a_static_box_has_exactly_zero_flow() -> None:
     assert np.all(gt.flow == 0) and gt.num_points.tolist() == [400]
 
 
-def _to_W(raw: np.ndarray, w_t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    xyz = np.full((raw.shape[0], 3), np.nan, np.float32)
-    inten = np.full(raw.shape[0], np.nan, np.float32)
+def _to_W(raw: np.ndarray, w_t_s: np.ndarray, labeler: LabelPlan | None = None, k: int = 0
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """``sweep_to_W`` of ``raw`` into NaN-filled outputs: kept xyz, intensity, cell entries (of sweep ``k``
+    of ``labeler``'s grid; no boxes by default) and the count."""
+    if labeler is None:
+        labeler = plan_sample_gt([0], np.eye(4), [], np.zeros(0, bool), 1, GTConfig())
+    n = raw.shape[0]
+    xyz = np.full((n, 3), np.nan, np.float32)
+    inten = np.full(n, np.nan, np.float32)
+    entry = np.full(n, -7, np.int32)
     kept = sweep_to_W(raw, w_t_s[:3, :3].astype(np.float32), w_t_s[:3, 3].astype(np.float32),
-                      bool(np.array_equal(w_t_s, np.eye(4))), xyz, inten)
-    return xyz[:kept], inten[:kept], kept
+                      bool(np.array_equal(w_t_s, np.eye(4))), *labeler.sweep_cells(k), xyz, inten, entry)
+    assert np.all(entry[kept:] == -7) and np.all(np.isnan(inten[kept:]))      # nothing written past the kept rows
+    return xyz[:kept], inten[:kept], entry[:kept], kept
 
 
 def test_sweep_transform_equals_float64_drops_non_finite_rows_and_ignores_the_ring_column() -> None:
@@ -305,21 +314,71 @@ def test_sweep_transform_equals_float64_drops_non_finite_rows_and_ignores_the_ri
                           rng.integers(0, 32, (3000, 1))], axis=1).astype(np.float32)
     w_t_s = make_transform(Quaternion(axis=[0.1, 0.2, 1], angle=0.3).rotation_matrix, [4.0, -3.0, 0.2])
     want = raw[:, :3].astype(np.float64) @ w_t_s[:3, :3].T + w_t_s[:3, 3]
-    xyz, inten, kept = _to_W(raw, w_t_s)
-    assert kept == 3000
+    xyz, inten, entry, kept = _to_W(raw, w_t_s)
+    assert kept == 3000 and np.all(entry == -1)        # no boxes: no candidates
     np.testing.assert_allclose(xyz, want, atol=3e-5, rtol=0)
+    rot, t = w_t_s[:3, :3].astype(np.float32), w_t_s[:3, 3].astype(np.float32)
+    x, y, z = raw[:, 0], raw[:, 1], raw[:, 2]
+    for a in range(3):                                  # the docstring's float32 steps, to the bit
+        np.testing.assert_array_equal(xyz[:, a], ((rot[a, 0] * x + rot[a, 1] * y) + rot[a, 2] * z) + t[a])
     np.testing.assert_array_equal(inten, raw[:, 3])
     bad = raw.copy()
     bad[::7, 4] = np.nan                                            # the unused ring column: kept
     bad[5, 0], bad[11, 2], bad[12, 3], bad[13, 1] = np.nan, np.inf, -np.inf, np.nan   # dropped
-    xyz2, inten2, kept2 = _to_W(bad, w_t_s)
+    bad[2900, 1] = np.inf                                           # in the second block of rows too
+    xyz2, inten2, _, kept2 = _to_W(bad, w_t_s)
     keep = np.ones(3000, bool)
-    keep[[5, 11, 12, 13]] = False
-    assert kept2 == 2996
+    keep[[5, 11, 12, 13, 2900]] = False
+    assert SWEEP_BLOCK_ROWS < 2900 and kept2 == 2995
     np.testing.assert_array_equal(xyz2, xyz[keep])
     np.testing.assert_array_equal(inten2, raw[keep, 3])
-    xyz3, _, _ = _to_W(raw, np.eye(4))                              # the keyframe: bit-exact copy
+    xyz3, _, _, _ = _to_W(raw, np.eye(4))                           # the keyframe: bit-exact copy
     assert xyz3.tobytes() == np.ascontiguousarray(raw[:, :3]).tobytes()
+
+
+def test_cell_entries_found_while_moving_sweeps_to_W_give_the_labels_of_the_plain_lookup() -> None:
+    """The build looks up each point's candidate boxes inside ``sweep_to_W`` and labels sweep by sweep;
+    that must equal ``compute_sample_gt`` on the same points (which looks them up itself, all at once),
+    including a sweep with dropped rows and the keyframe sweep."""
+    t_key = 1_533_151_603_547_590
+    g_T_w = make_transform(quat_to_rotmat(quat_from_yaw(0.3)), [400.0, 1200.0, 1.8])
+    times = t_key - 50_000 * np.arange(4)
+    rng = np.random.default_rng(21)
+    tracks, centers = [], []
+    for _ in range(5):                                     # cars 5 .. 25 m away, moving
+        c_w = np.r_[rng.uniform(5, 25, 2) * rng.choice([-1, 1], 2), -0.9]
+        centers.append(c_w)
+        c_g = (g_T_w @ np.r_[c_w, 1.0])[:3]
+        kt = t_key + 500_000 * np.array([-1, 0])
+        v = np.r_[rng.uniform(-10, 10, 2), 0.0]
+        tracks.append(Track(kt, np.stack([c_g - 0.5 * v, c_g]), np.tile(quat_from_yaw(rng.uniform(-3, 3)), (2, 1)),
+                            np.tile([1.9, 4.6, 1.7], (2, 1))))
+    labeler = plan_sample_gt(times, g_T_w, tracks, np.ones(5, bool), 10, GTConfig())
+    xyz, inten, sweep, entries = [], [], [], []
+    for k in range(4):
+        w_t_s = np.eye(4) if k == 0 else make_transform(quat_to_rotmat(quat_from_yaw(0.01 * k)), [-0.4 * k, 0.1, 0])
+        near = np.repeat(centers, 400, axis=0)[:, :2] + rng.uniform(-4, 4, (2000, 2))   # half of them near the cars
+        raw = np.concatenate([np.concatenate([rng.uniform(-30, 30, (2000, 2)), near]), rng.uniform(-2, 1, (4000, 1)),
+                              rng.uniform(0, 255, (4000, 2))], axis=1).astype(np.float32)
+        if k == 2:
+            raw[[3, 70, 3000], [0, 2, 3]] = [np.nan, np.inf, np.nan]
+        p, i, e, kept = _to_W(raw, w_t_s, labeler, k)
+        xyz.append(p), inten.append(i), sweep.append(np.full(kept, k, np.uint8)), entries.append(e)
+    pts, sw, ent = np.concatenate(xyz), np.concatenate(sweep), np.concatenate(entries)
+    assert len(pts) == 4 * 4000 - 3 and np.sum(ent != -1) > 1000
+    box_points = labeler.new_counts()
+    out = (np.empty(len(pts), np.int16), np.empty(len(pts), np.uint8), np.empty((len(pts), 3), np.float32),
+           np.empty(len(pts), bool))
+    at = 0
+    for p in xyz:                                           # sweep by sweep, as the build labels them
+        rows = slice(at, at + len(p))
+        labeler.label_into(pts[rows], ent[rows], tuple(a[rows] for a in out), box_points)
+        at += len(p)
+    got = labeler.result(out, box_points)
+    want = compute_sample_gt(pts, sw, times, g_T_w, tracks, np.ones(5, bool), 10, GTConfig())
+    assert np.sum(got.instance >= 0) > 300 and np.sum(got.flow != 0) > 300
+    for name in ("instance", "segment", "flow", "flow_valid", "num_points", "motions", "dynamic"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
 
 
 def _write_shard(path: Path, samples: int, codec: ShardCodec) -> tuple[str, list[dict[str, np.ndarray]]]:

@@ -17,16 +17,18 @@ from nusc_flowgt.gt.interp import (
 )
 from nusc_flowgt.gt.labels import (
     GTConfig,
+    LabelPlan,
     SampleGT,
     assign_points_to_boxes,
     center_displacement,
     compute_sample_gt,
+    plan_sample_gt,
     point_flows,
     rectification_transforms,
 )
 
 __all__ = [
-    "INTERP_METHODS", "OUTSIDE_POLICIES", "GTConfig", "PackedTracks", "SampleGT", "SweepBoxes", "Track",
+    "INTERP_METHODS", "OUTSIDE_POLICIES", "GTConfig", "LabelPlan", "PackedTracks", "SampleGT", "SweepBoxes", "Track",
     "assign_points_to_boxes", "boxes_at_times", "center_displacement", "center_tangents",
-    "check_interp_options", "compute_sample_gt", "point_flows", "rectification_transforms",
+    "check_interp_options", "compute_sample_gt", "plan_sample_gt", "point_flows", "rectification_transforms",
 ]

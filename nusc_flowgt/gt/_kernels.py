@@ -22,6 +22,9 @@ import numpy.typing as npt
 
 NDArrayI32 = npt.NDArray[np.int32]
 
+#: Rows :func:`sweep_to_W` moves at a time (its ``(4, rows)`` float32 columns then fit in the L1 cache).
+SWEEP_BLOCK_ROWS = 2048
+
 
 @numba.njit(cache=True, nogil=True)
 def grid_cells(ix0: npt.NDArray[np.int64], ix1: npt.NDArray[np.int64], iy0: npt.NDArray[np.int64],
@@ -115,29 +118,78 @@ def member_boxes(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def member_labels(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64],
-                  ny: int, group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32, multi_start: NDArrayI32,
-                  multi_box: NDArrayI32, box: npt.NDArray[np.float64], margin: float, tie: float,
-                  box_id: NDArrayI32, instance_of: NDArrayI32, segment_of: npt.NDArray[np.uint8],
-                  table: npt.NDArray[np.float32], motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32,
-                  segment: npt.NDArray[np.uint8], flow: npt.NDArray[np.float32], flow_valid: npt.NDArray[np.bool_],
-                  box_points: npt.NDArray[np.int64]) -> None:
-    """:func:`member_boxes`, then the labels of every point from its box (:func:`_label_into`), in the
-    same pass (each point's coordinates are read once).
+def cell_entries(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64], ny: int,
+                 group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32, entry: NDArrayI32) -> None:
+    """``entry[i] = cell_box[key of point i]`` (the cell lookup of :func:`member_boxes`) for every point.
 
     Args:
-        pts .. box_id: as :func:`member_boxes`; ``box_id[b]`` is the flat ``m * K + k`` of box ``b``.
-        instance_of: ``(MK,)`` int32. segment_of: ``(MK,)`` uint8. table: ``(MK, 16)`` float32 flow
-            table. motion_valid: ``(MK,)`` bool.
-        instance: ``(N,)`` int32 or int16, segment: ``(N,)`` uint8, flow: ``(N, 3)`` float32,
-            flow_valid: ``(N,)`` bool, written. box_points: ``(MK,)`` int64, incremented.
+        pts .. cell_box: as :func:`member_boxes`.
+        entry: ``(N,)`` int32, written (the input of :func:`labels_from_entries`).
     """
     nyb, x0, y0, inv, lastx, lasty = _grid_consts(grid, ny)
     for i in range(pts.shape[0]):
-        v = _cell_of(pts, i, grp, x0, y0, inv, lastx, lasty, nyb, group_offset, cell_box)
+        entry[i] = _cell_of(pts, i, grp, x0, y0, inv, lastx, lasty, nyb, group_offset, cell_box)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def labels_from_entries(pts: npt.NDArray[np.floating], entry: NDArrayI32, multi_start: NDArrayI32,
+                        multi_box: NDArrayI32, box: npt.NDArray[np.float64], margin: float, tie: float,
+                        box_id: NDArrayI32, instance_of: NDArrayI32, segment_of: npt.NDArray[np.uint8],
+                        table: npt.NDArray[np.float32], motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32,
+                        segment: npt.NDArray[np.uint8], flow: npt.NDArray[np.float32],
+                        flow_valid: npt.NDArray[np.bool_], box_points: npt.NDArray[np.int64]) -> None:
+    """The membership of :func:`member_boxes` from each point's cell entry, and the labels of every point
+    from its box: background first for all (:func:`_background_into`), then :func:`_member_into` for the
+    points inside a box (only those whose cell lists candidates are tested).
+
+    Args:
+        pts: as :func:`member_boxes`. entry: ``(N,)`` int32 cell entries (:func:`cell_entries`, or
+            :func:`sweep_to_W`). multi_start .. box_id: as :func:`member_boxes`; ``box_id[b]`` is the
+            flat ``m * K + k`` of box ``b``.
+        instance_of: ``(MK,)`` int32. segment_of: ``(MK,)`` uint8. table: ``(MK, 16)`` float32 flow
+            table. motion_valid: ``(MK,)`` bool.
+        instance: ``(N,)`` int32 or int16, segment: ``(N,)`` uint8, flow: ``(N, 3)`` float32 C-contiguous,
+            flow_valid: ``(N,)`` bool, written. box_points: ``(MK,)`` int64, incremented.
+    """
+    _background_into(instance, segment, flow, flow_valid)
+    _members_into(pts, entry, multi_start, multi_box, box, margin, tie, box_id, instance_of, segment_of, table,
+                  motion_valid, instance, segment, flow, flow_valid, box_points)
+
+
+# The two passes of labels_from_entries are separate functions: compiled as one, the member loop runs
+# several times slower (measured), and each fill loop here compiles to wide stores.
+@numba.njit(cache=True, nogil=True)
+def _background_into(instance: NDArrayI32, segment: npt.NDArray[np.uint8], flow: npt.NDArray[np.float32],
+                     flow_valid: npt.NDArray[np.bool_]) -> None:
+    """Every point background: instance -1, segment 0, flow 0, flow valid."""
+    n = instance.shape[0]
+    for i in range(n):
+        instance[i] = -1
+    for i in range(n):
+        segment[i] = 0
+    for i in range(n):
+        flow_valid[i] = True
+    flat = flow.reshape(-1)
+    for i in range(3 * n):
+        flat[i] = 0
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _members_into(pts: npt.NDArray[np.floating], entry: NDArrayI32, multi_start: NDArrayI32, multi_box: NDArrayI32,
+                  box: npt.NDArray[np.float64], margin: float, tie: float, box_id: NDArrayI32,
+                  instance_of: NDArrayI32, segment_of: npt.NDArray[np.uint8], table: npt.NDArray[np.float32],
+                  motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32, segment: npt.NDArray[np.uint8],
+                  flow: npt.NDArray[np.float32], flow_valid: npt.NDArray[np.bool_],
+                  box_points: npt.NDArray[np.int64]) -> None:
+    """:func:`_member_into` for every point inside a box (the others are left as they are)."""
+    for i in range(pts.shape[0]):
+        v = entry[i]
+        if v == -1:
+            continue
         b = _box_of(pts, i, v, multi_start, multi_box, box, margin, tie)
-        _label_into(pts, i, box_id[b] if b >= 0 else -1, instance_of, segment_of, table, motion_valid, instance,
-                    segment, flow, flow_valid, box_points)
+        if b >= 0:
+            _member_into(pts, i, box_id[b], instance_of, segment_of, table, motion_valid, instance, segment, flow,
+                         flow_valid, box_points)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -147,16 +199,23 @@ def _grid_consts(grid: npt.NDArray[np.float64], ny: int) -> tuple[int, float, fl
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _cell_of(pts: npt.NDArray[np.floating], i: int, grp: npt.NDArray[np.uint8], x0: float, y0: float, inv: float,
-             lastx: float, lasty: float, nyb: int, group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32) -> int:
-    """``cell_box[key of point i]`` (:func:`member_boxes`)."""
-    fx = (np.float64(pts[i, 0]) - x0) * inv
-    fy = (np.float64(pts[i, 1]) - y0) * inv
+def _cell_key(x: float, y: float, x0: float, y0: float, inv: float, lastx: float, lasty: float, nyb: int) -> int:
+    """The key of float64 point ``x, y`` within its group's cells (:func:`member_boxes`)."""
+    fx = (x - x0) * inv
+    fy = (y - y0) * inv
     fx = fx if fx <= lastx else lastx    # noqa: FURB136 - not min(): NaN -> last
     fx = fx if fx >= 0.0 else 0.0        # noqa: FURB136
     fy = fy if fy <= lasty else lasty    # noqa: FURB136
     fy = fy if fy >= 0.0 else 0.0        # noqa: FURB136
-    return cell_box[group_offset[grp[i]] + int(fx) * nyb + int(fy)]
+    return int(fx) * nyb + int(fy)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _cell_of(pts: npt.NDArray[np.floating], i: int, grp: npt.NDArray[np.uint8], x0: float, y0: float, inv: float,
+             lastx: float, lasty: float, nyb: int, group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32) -> int:
+    """``cell_box[key of point i]`` (:func:`member_boxes`)."""
+    return cell_box[group_offset[grp[i]] + _cell_key(np.float64(pts[i, 0]), np.float64(pts[i, 1]), x0, y0, inv,
+                                                     lastx, lasty, nyb)]
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -257,81 +316,148 @@ def _flow_valid_into(pts: npt.NDArray[np.floating], i: int, b: int, table: npt.N
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _label_into(pts: npt.NDArray[np.floating], i: int, b: int, instance_of: NDArrayI32,
-                segment_of: npt.NDArray[np.uint8], table: npt.NDArray[np.float32],
-                motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32, segment: npt.NDArray[np.uint8],
-                flow: npt.NDArray[np.float32], flow_valid: npt.NDArray[np.bool_],
-                box_points: npt.NDArray[np.int64]) -> None:
-    """Labels of point ``i`` of flat box ``b`` (``m * K + k``): ``instance_of[b]``, ``segment_of[b]``,
-    flow and validity as :func:`flows_into`, ``box_points[b] += 1``; for ``b < 0``: -1, 0
-    (background), flow 0, valid."""
-    if b < 0:
-        instance[i] = -1
-        segment[i] = 0
-    else:
-        instance[i] = instance_of[b]
-        segment[i] = segment_of[b]
-        box_points[b] += 1
+def _member_into(pts: npt.NDArray[np.floating], i: int, b: int, instance_of: NDArrayI32,
+                 segment_of: npt.NDArray[np.uint8], table: npt.NDArray[np.float32],
+                 motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32, segment: npt.NDArray[np.uint8],
+                 flow: npt.NDArray[np.float32], flow_valid: npt.NDArray[np.bool_],
+                 box_points: npt.NDArray[np.int64]) -> None:
+    """Labels of point ``i`` of flat box ``b >= 0`` (``m * K + k``): ``instance_of[b]``, ``segment_of[b]``,
+    flow and validity as :func:`flows_into`, ``box_points[b] += 1``."""
+    instance[i] = instance_of[b]
+    segment[i] = segment_of[b]
+    box_points[b] += 1
     _flow_valid_into(pts, i, b, table, motion_valid, flow, flow_valid)
 
 
 @numba.njit(cache=True, nogil=True)
 def sweep_to_W(raw: npt.NDArray[np.float32], rot: npt.NDArray[np.float32], trans: npt.NDArray[np.float32],
-               identity: bool, xyz: npt.NDArray[np.float32], intensity: npt.NDArray[np.float32]) -> int:
-    """Move one sweep's rows to W, dropping rows with a NaN / inf ``x, y, z`` or intensity.
+               identity: bool, grid: npt.NDArray[np.float64], ny: int, key0: int, cell_box: NDArrayI32,
+               xyz: npt.NDArray[np.float32], intensity: npt.NDArray[np.float32], entry: NDArrayI32) -> int:
+    """Move one sweep's rows to W, dropping rows with a NaN / inf ``x, y, z`` or intensity, and look up
+    the cell entry of each kept point in the sweep's group of a :func:`member_boxes` grid.
 
     For each kept row ``i`` (in file order, written to the next free row ``j``):
     ``xyz[j, a] = ((rot[a, 0] x + rot[a, 1] y) + rot[a, 2] z) + trans[a]``, every step rounded to
     float32 (within a few float32 units of the float64 result: about 1e-5 m at 80 m), or ``x, y, z``
-    unchanged when ``identity`` (the keyframe sweep); ``intensity[j]`` = column 3. The ring column
-    (4) is not read.
+    unchanged when ``identity`` (the keyframe sweep); ``intensity[j]`` = column 3; ``entry[j]`` =
+    ``cell_box[key0 + key of xyz[j]]`` as :func:`cell_entries` (``key0`` = the group's first key). The
+    ring column (4) is not read.
+
+    The work is split into simple loops over ``x``, ``y``, ``z``, intensity columns of
+    :data:`SWEEP_BLOCK_ROWS` rows, which the compiler turns into SIMD code; the arithmetic of each value
+    is the same as one row at a time.
 
     Args:
         raw: ``(n, 5)`` float32 ``.pcd.bin`` rows in the sensor frame, C-contiguous.
         rot: ``(3, 3)`` float32 ``W_R_sweep``. trans: ``(3,)`` float32 ``W_t_sweep``.
         identity: whether ``W_T_sweep`` is the identity.
-        xyz: ``(>= n, 3)`` float32, written (rows ``0 .. kept - 1``). intensity: ``(>= n,)`` float32, written.
+        grid, ny, cell_box: as :func:`member_boxes`. key0: the first key of the sweep's group.
+        xyz: ``(>= n, 3)`` float32, written (rows ``0 .. kept - 1``). intensity: ``(>= n,)`` float32 and
+            entry: ``(>= n,)`` int32, written (rows ``0 .. kept - 1``).
 
     Returns:
         The number of rows kept.
     """
+    flat = raw.reshape(-1)
+    out = xyz.reshape(-1)
+    cols = np.empty((4, SWEEP_BLOCK_ROWS), dtype=np.float32)
+    xs, ys, zs, ws = cols[0], cols[1], cols[2], cols[3]
+    j = 0
+    for i0 in range(0, raw.shape[0], SWEEP_BLOCK_ROWS):     # blocks of rows: the columns stay in the CPU cache
+        i1 = min(i0 + SWEEP_BLOCK_ROWS, raw.shape[0])
+        n = i1 - i0
+        _columns_to_W(flat[5 * i0:5 * i1], n, rot, trans, identity, xs, ys, zs, ws)
+        if _any_non_finite(xs, ys, zs, ws, n):
+            n = _keep_finite_rows(raw[i0:i1], xs, ys, zs, ws)
+        _interleave_into(xs, ys, zs, ws, n, out[3 * j:3 * (j + n)], intensity[j:j + n])
+        _column_keys(xs, ys, n, grid, ny, key0, entry[j:j + n])
+        _entries_of_keys(entry[j:j + n], n, cell_box)
+        j += n
+    return j
+
+
+# The loops of sweep_to_W are separate functions: each then compiles to SIMD code (compiled as one
+# function they ran about 1.7 times slower, measured).
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _column_keys(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], n: int, grid: npt.NDArray[np.float64],
+                 ny: int, key0: int, key: NDArrayI32) -> None:
+    """``key[i] = key0 + key of (xs[i], ys[i])`` (:func:`_cell_key`) for ``i < n``."""
+    nyb, x0, y0, inv, lastx, lasty = _grid_consts(grid, ny)
+    for i in range(n):
+        key[i] = key0 + _cell_key(np.float64(xs[i]), np.float64(ys[i]), x0, y0, inv, lastx, lasty, nyb)
+
+
+@numba.njit(cache=True, nogil=True)
+def _entries_of_keys(key: NDArrayI32, n: int, cell_box: NDArrayI32) -> None:
+    """``key[i] = cell_box[key[i]]`` for ``i < n`` (keys are >= 0: read as unsigned, no negative-index test)."""
+    for i in range(n):
+        key[i] = cell_box[np.uint64(key[i])]
+
+
+@numba.njit(cache=True, nogil=True)
+def _columns_to_W(flat: npt.NDArray[np.float32], n: int, rot: npt.NDArray[np.float32],
+                  trans: npt.NDArray[np.float32], identity: bool, xs: npt.NDArray[np.float32],
+                  ys: npt.NDArray[np.float32], zs: npt.NDArray[np.float32], ws: npt.NDArray[np.float32]) -> None:
+    """:func:`sweep_to_W`'s transform of all ``n`` rows of ``flat`` (``(5 n,)``) into columns ``xs``, ``ys``,
+    ``zs`` and intensity ``ws`` (rows with non-finite values included)."""
+    if identity:
+        for i in range(n):
+            xs[i] = flat[5 * i]
+            ys[i] = flat[5 * i + 1]
+            zs[i] = flat[5 * i + 2]
+            ws[i] = flat[5 * i + 3]
+        return
     r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
     r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
     r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
     t0, t1, t2 = trans[0], trans[1], trans[2]
-    n = raw.shape[0]
-    # Fast path for the usual all-finite file: one branch-free check (0 * v is 0 for finite v, NaN for
-    # NaN / inf), then a loop without per-row tests.
-    probe = np.float32(0)
     for i in range(n):
-        probe += np.float32(0) * raw[i, 0] + np.float32(0) * raw[i, 1] + np.float32(0) * raw[i, 2] \
-            + np.float32(0) * raw[i, 3]
-    if probe == 0 and not identity:
-        for i in range(n):
-            x = raw[i, 0]
-            y = raw[i, 1]
-            z = raw[i, 2]
-            xyz[i, 0] = ((r00 * x + r01 * y) + r02 * z) + t0
-            xyz[i, 1] = ((r10 * x + r11 * y) + r12 * z) + t1
-            xyz[i, 2] = ((r20 * x + r21 * y) + r22 * z) + t2
-            intensity[i] = raw[i, 3]
-        return n
+        x = flat[5 * i]
+        y = flat[5 * i + 1]
+        z = flat[5 * i + 2]
+        xs[i] = ((r00 * x + r01 * y) + r02 * z) + t0
+        ys[i] = ((r10 * x + r11 * y) + r12 * z) + t1
+        zs[i] = ((r20 * x + r21 * y) + r22 * z) + t2
+        ws[i] = flat[5 * i + 3]
+
+
+@numba.njit(cache=True, nogil=True)
+def _any_non_finite(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], zs: npt.NDArray[np.float32],
+                    ws: npt.NDArray[np.float32], n: int) -> bool:
+    """Whether any of the first ``n`` values of the columns is NaN / inf (``v - v`` is 0 only for finite
+    ``v``). A non-finite ``x``, ``y`` or ``z`` makes every transformed coordinate non-finite (its product
+    by a coefficient, even 0, is NaN / inf), so the transformed columns tell as much as the rows."""
+    bad = False
+    for i in range(n):
+        bad |= ((xs[i] - xs[i]) != 0) | ((ys[i] - ys[i]) != 0) | ((zs[i] - zs[i]) != 0) | ((ws[i] - ws[i]) != 0)
+    return bad
+
+
+@numba.njit(cache=True, nogil=True)
+def _keep_finite_rows(raw: npt.NDArray[np.float32], xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32],
+                      zs: npt.NDArray[np.float32], ws: npt.NDArray[np.float32]) -> int:
+    """Move the columns' values of the rows of ``raw`` whose ``x, y, z`` and intensity are finite to the
+    front (in order); returns how many."""
     j = 0
-    for i in range(n):
-        x = raw[i, 0]
-        y = raw[i, 1]
-        z = raw[i, 2]
-        w = raw[i, 3]
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z) and np.isfinite(w)):
-            continue
-        if identity:
-            xyz[j, 0] = x
-            xyz[j, 1] = y
-            xyz[j, 2] = z
-        else:
-            xyz[j, 0] = ((r00 * x + r01 * y) + r02 * z) + t0
-            xyz[j, 1] = ((r10 * x + r11 * y) + r12 * z) + t1
-            xyz[j, 2] = ((r20 * x + r21 * y) + r22 * z) + t2
-        intensity[j] = w
-        j += 1
+    for i in range(raw.shape[0]):
+        if np.isfinite(raw[i, 0]) and np.isfinite(raw[i, 1]) and np.isfinite(raw[i, 2]) and np.isfinite(raw[i, 3]):
+            xs[j] = xs[i]
+            ys[j] = ys[i]
+            zs[j] = zs[i]
+            ws[j] = ws[i]
+            j += 1
     return j
+
+
+@numba.njit(cache=True, nogil=True)
+def _interleave_into(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], zs: npt.NDArray[np.float32],
+                     ws: npt.NDArray[np.float32], n: int, flat: npt.NDArray[np.float32],
+                     intensity: npt.NDArray[np.float32]) -> None:
+    """``flat[3 i + 0, 1, 2] = xs[i], ys[i], zs[i]`` and ``intensity[i] = ws[i]`` for ``i < n`` (columns back
+    to ``(n, 3)`` rows)."""
+    for i in range(n):
+        flat[3 * i] = xs[i]
+        flat[3 * i + 1] = ys[i]
+        flat[3 * i + 2] = zs[i]
+    for i in range(n):
+        intensity[i] = ws[i]

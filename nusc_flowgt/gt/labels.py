@@ -443,47 +443,134 @@ def _label_outputs(n: int, out: tuple[np.ndarray, np.ndarray, np.ndarray, np.nda
     return out
 
 
-def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_times_us: NDArrayInt,
-                      global_T_W: NDArrayFloat, tracks: Sequence[Track] | PackedTracks | SweepBoxes,
-                      annotated: NDArrayBool, nsweeps: int, config: GTConfig,
-                      out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> SampleGT:
-    """All ground truth of one keyframe sample (DESIGN.md section 3; policies in the module docstring).
+@dataclass(frozen=True)
+class LabelPlan:
+    """What labelling one keyframe sample's points needs, from its boxes alone (:func:`plan_sample_gt`):
+    its per-instance ground truth and the prefilter grid and flow table of the per-point pass.
 
-    Args:
-        points_W: ``(N, 3)`` (or ``(N, >=3)``) float points in W, every sweep already moved to W.
-        sweep_index: ``(N,)`` uint8, 0 = keyframe sweep, k = k steps back (``< S``).
-        sweep_times_us: ``(S,)`` int64 sweep timestamps, index k = k steps back, ``1 <= S <= nsweeps``;
-            ``[0]`` is the keyframe's LIDAR_TOP timestamp (= the sample's, so annotated boxes are EXACT).
-        global_T_W: ``(4, 4)`` float64, the keyframe LIDAR_TOP frame in global.
-        tracks: ``M`` instances' annotations (global frame), in the order of the instance list; or the
-            same already packed with ``config.interp`` (:meth:`PackedTracks.from_tracks`); or their boxes
-            at ``sweep_times_us`` already
-            interpolated with ``config.interp`` and ``config.outside`` (``(M, S)``, e.g. at every sweep
-            of a scene once, then :meth:`SweepBoxes.take`).
-        annotated: ``(M,)`` bool, annotated at this keyframe.
-        nsweeps: ``K``, the build's window length (second axis of the per-instance outputs).
-        config: :class:`GTConfig`.
-        out: where to write the per-point labels (e.g. a shard writer's buffers): C-contiguous
-            ``instance`` ``(N,)`` int32 or int16, ``segment`` ``(N,)`` uint8, ``flow`` ``(N, 3)`` float32,
-            ``flow_valid`` ``(N,)`` bool; None to allocate them (instance int32).
+    A build makes it before reading the sample's sweeps; for each sweep it looks up the points' cell
+    entries while it moves them to W (:meth:`sweep_cells`, :func:`~nusc_flowgt.gt._kernels.sweep_to_W`)
+    and labels them (:meth:`label_into`); then :meth:`result`. :meth:`label` does all of it for points
+    already in W.
 
-    Returns:
-        :class:`SampleGT` (its per-point arrays are ``out`` when given).
+    Attributes:
+        sweeps: ``S``, sweeps of the window. nsweeps: ``K``.
+        motions, motion_valid, boxes_sweep, box_source, dynamic, displacement: as :class:`SampleGT`
+            (``motions`` float64 here).
+        grid: the prefilter grid of the boxes (:class:`_BoxGrid`), None when there is no box.
+        box_id: ``(B,)`` int32 flat ``m * K + k`` of each grid box. instance_of: ``(M * K,)`` int32,
+            segment_of: ``(M * K,)`` uint8, what a member point of ``(m, k)`` gets. table: ``(M * K, 16)``
+            float32 flow table (:func:`_flow_table`). flat_valid: ``(M * K,)`` bool.
     """
-    pts = np.asarray(points_W)
-    if pts.ndim != 2 or pts.shape[1] < 3:
-        raise ValueError(f"points_W must be (N, >=3), got {pts.shape}")
-    n = pts.shape[0]
-    sweep = np.asarray(sweep_index)
-    if sweep.shape != (n,):
-        raise ValueError(f"sweep_index must be ({n},), got {sweep.shape}")
+
+    sweeps: int
+    nsweeps: int
+    motions: NDArrayF64
+    motion_valid: NDArrayBool
+    boxes_sweep: NDArrayF64
+    box_source: NDArrayU8
+    dynamic: NDArrayBool
+    displacement: NDArrayF64
+    grid: _BoxGrid | None
+    box_id: NDArrayI32
+    instance_of: NDArrayI32
+    segment_of: NDArrayU8
+    table: NDArrayF32
+    flat_valid: NDArrayBool
+
+    def sweep_cells(self, k: int) -> tuple[NDArrayF64, int, int, NDArrayI32]:
+        """``grid, ny, key0, cell_box`` of sweep ``k`` for :func:`~nusc_flowgt.gt._kernels.sweep_to_W`
+        (a one-cell empty grid when there is no box: every entry -1)."""
+        if self.grid is None:
+            return _EMPTY_GRID, 0, 0, _EMPTY_CELLS
+        g = self.grid
+        return g.kernel_args()[0], g.ny, int(g.group_offset[k]), g.cell_box
+
+    def label(self, points_W: NDArrayFloat, sweep_index: NDArrayInt,
+              out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> SampleGT:
+        """The ground truth of the sample with its points (:func:`compute_sample_gt`).
+
+        Args:
+            points_W: ``(N, 3)`` (or ``(N, >=3)``) points in W. sweep_index: ``(N,)``, ``< S``.
+            out: as :func:`compute_sample_gt`.
+        """
+        pts = np.asarray(points_W)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            raise ValueError(f"points_W must be (N, >=3), got {pts.shape}")
+        n = pts.shape[0]
+        sweep = np.asarray(sweep_index)
+        if sweep.shape != (n,):
+            raise ValueError(f"sweep_index must be ({n},), got {sweep.shape}")
+        if n and int(sweep.max()) >= self.sweeps:
+            raise ValueError(f"sweep_index has {int(sweep.max())} but the window has only {self.sweeps} sweeps")
+        labels = _label_outputs(n, out)                                     # every entry written below
+        kpts = _kernel_points(pts)
+        entries = np.full(n, -1, dtype=np.int32)
+        if self.grid is not None and n:
+            _kernels.cell_entries(kpts, _kernel_groups(sweep, self.nsweeps), *self.grid.kernel_args()[:4], entries)
+        box_points = self.new_counts()
+        self.label_into(kpts, entries, labels, box_points)
+        return self.result(labels, box_points)
+
+    def new_counts(self) -> npt.NDArray[np.int64]:
+        """``(M * K,)`` int64 zeros: the per-box point counts :meth:`label_into` increments."""
+        return np.zeros(self.table.shape[0], dtype=np.int64)
+
+    def label_into(self, points: NDArrayFloat, entries: NDArrayI32,
+                   out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], box_points: npt.NDArray[np.int64]
+                   ) -> None:
+        """Labels of some of the sample's points (e.g. one sweep's, while they are in the CPU cache) into
+        ``out``, without the checks of :meth:`label`.
+
+        Args:
+            points: ``(n, >=3)`` C-contiguous float32 / float64 points in W.
+            entries: ``(n,)`` int32 C-contiguous, their cell entries (found with :meth:`sweep_cells` by
+                :func:`~nusc_flowgt.gt._kernels.sweep_to_W`, or by ``cell_entries``).
+            out: ``instance, segment, flow, flow_valid`` of these rows, as ``out`` of
+                :func:`compute_sample_gt`, written.
+            box_points: from :meth:`new_counts`, incremented by the points of each box.
+        """
+        instance, segment, flow, flow_valid = out
+        if self.grid is None or points.shape[0] == 0:                   # every point is background
+            instance[:] = -1
+            segment[:] = Segment.BACKGROUND
+            flow[:] = 0
+            flow_valid[:] = True
+            return
+        _kernels.labels_from_entries(points, entries, *self.grid.kernel_args()[4:], self.box_id, self.instance_of,
+                                     self.segment_of, self.table, self.flat_valid, instance, segment, flow, flow_valid,
+                                     box_points)
+
+    def result(self, out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+               box_points: npt.NDArray[np.int64]) -> SampleGT:
+        """The :class:`SampleGT` of the sample from its points' labels ``out`` (every row written by
+        :meth:`label_into`) and their per-box counts."""
+        instance, segment, flow, flow_valid = out
+        m, k_all = self.motion_valid.shape
+        return SampleGT(
+            instance=instance, segment=segment, flow=flow, flow_valid=flow_valid,
+            motions=self.motions.astype(np.float32), motion_valid=self.motion_valid,
+            boxes=self.boxes_sweep[:, 0].copy(), boxes_sweep=self.boxes_sweep, box_source=self.box_source,
+            dynamic=self.dynamic, displacement=self.displacement,
+            num_points=box_points.reshape(m, k_all).sum(axis=1).astype(np.int32))
+
+
+#: :meth:`LabelPlan.sweep_cells` without boxes: ``x0, y0, cell, nx + 1, ny + 1`` of a grid with
+#: ``nx = ny = 0`` (its border cells only, keys 0 .. 3) and its cell table, all empty.
+_EMPTY_GRID: Final[NDArrayF64] = np.array([0.0, 0.0, 1.0, 1.0, 1.0])
+_EMPTY_CELLS: Final[NDArrayI32] = np.full(4, -1, dtype=np.int32)
+
+
+def plan_sample_gt(sweep_times_us: NDArrayInt, global_T_W: NDArrayFloat,
+                   tracks: Sequence[Track] | PackedTracks | SweepBoxes, annotated: NDArrayBool, nsweeps: int,
+                   config: GTConfig) -> LabelPlan:
+    """The per-instance ground truth of one keyframe sample and what labelling its points needs
+    (:func:`compute_sample_gt` without the points; arguments as there)."""
     times = np.asarray(sweep_times_us, dtype=np.int64).reshape(-1)
     s = times.shape[0]
     k_all = int(nsweeps)
     if not 1 <= s <= k_all:
         raise ValueError(f"need 1 <= len(sweep_times_us) <= nsweeps, got {s} sweeps for nsweeps={k_all}")
-    if n and int(sweep.max()) >= s:
-        raise ValueError(f"sweep_index has {int(sweep.max())} but the window has only {s} sweeps")
     g_T_w = np.asarray(global_T_W, dtype=np.float64)
     if g_T_w.shape != (4, 4):
         raise ValueError(f"global_T_W must be (4, 4), got {g_T_w.shape}")
@@ -528,29 +615,48 @@ def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_tim
     displacement = center_displacement(boxes_sweep[..., :3], has_box)
     dynamic = displacement > config.dynamic_threshold
 
-    # Membership (assign_points_to_boxes) by flat (m, k) index, then each point's instance, segment and
-    # flow (point_flows, with q = the box centers), in one compiled pass (_kernels.member_labels).
-    kpts = _kernel_points(pts)
-    grp = _kernel_groups(sweep, k_all)
+    # Membership (assign_points_to_boxes) by flat (m, k) index; each member point's instance, segment and
+    # flow (point_flows, with q = the box centers) by flat index.
     grid, box_id = _box_grid(W_T_O[..., :3, 3], W_T_O[..., :3, :3], half, has_box, config.box_margin,
                              np.arange(m * k_all, dtype=np.int32).reshape(m, k_all))
-    box_points = np.zeros(m * k_all, dtype=np.int64)
-    instance, segment, flow, flow_valid = _label_outputs(n, out)          # every entry written below
-    if grid is None or n == 0:                                              # every point is background
-        instance[:] = -1
-        segment[:] = Segment.BACKGROUND
-        flow[:] = 0
-        flow_valid[:] = True
-    else:
-        instance_of = np.repeat(np.arange(m, dtype=np.int32), k_all)        # by flat (m, k) index
-        segment_of = np.repeat(np.where(dynamic, Segment.DYNAMIC_FG, Segment.STATIC_FG).astype(np.uint8), k_all)
-        table, mv = _flow_table(motions, motion_valid, W_T_O[..., :3, 3])
-        _kernels.member_labels(kpts, grp, *grid.kernel_args(), box_id, instance_of,
-                               segment_of, table, mv, instance, segment, flow, flow_valid, box_points)
+    instance_of = np.repeat(np.arange(m, dtype=np.int32), k_all)
+    segment_of = np.repeat(np.where(dynamic, Segment.DYNAMIC_FG, Segment.STATIC_FG).astype(np.uint8), k_all)
+    table, flat_valid = _flow_table(motions, motion_valid, W_T_O[..., :3, 3])
+    return LabelPlan(sweeps=s, nsweeps=k_all, motions=motions, motion_valid=motion_valid, boxes_sweep=boxes_sweep,
+                     box_source=source, dynamic=dynamic, displacement=displacement, grid=grid, box_id=box_id,
+                     instance_of=instance_of, segment_of=segment_of, table=table, flat_valid=flat_valid)
 
-    return SampleGT(
-        instance=instance, segment=segment, flow=flow, flow_valid=flow_valid,
-        motions=motions.astype(np.float32), motion_valid=motion_valid,
-        boxes=boxes_sweep[:, 0].copy(), boxes_sweep=boxes_sweep, box_source=source,
-        dynamic=dynamic, displacement=displacement,
-        num_points=box_points.reshape(m, k_all).sum(axis=1).astype(np.int32))
+
+def compute_sample_gt(points_W: NDArrayFloat, sweep_index: NDArrayInt, sweep_times_us: NDArrayInt,
+                      global_T_W: NDArrayFloat, tracks: Sequence[Track] | PackedTracks | SweepBoxes,
+                      annotated: NDArrayBool, nsweeps: int, config: GTConfig,
+                      out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> SampleGT:
+    """All ground truth of one keyframe sample (DESIGN.md section 3; policies in the module docstring):
+    :func:`plan_sample_gt`, then :meth:`LabelPlan.label` of the points.
+
+    Args:
+        points_W: ``(N, 3)`` (or ``(N, >=3)``) float points in W, every sweep already moved to W.
+        sweep_index: ``(N,)`` uint8, 0 = keyframe sweep, k = k steps back (``< S``).
+        sweep_times_us: ``(S,)`` int64 sweep timestamps, index k = k steps back, ``1 <= S <= nsweeps``;
+            ``[0]`` is the keyframe's LIDAR_TOP timestamp (= the sample's, so annotated boxes are EXACT).
+        global_T_W: ``(4, 4)`` float64, the keyframe LIDAR_TOP frame in global.
+        tracks: ``M`` instances' annotations (global frame), in the order of the instance list; or the
+            same already packed with ``config.interp`` (:meth:`PackedTracks.from_tracks`); or their boxes
+            at ``sweep_times_us`` already
+            interpolated with ``config.interp`` and ``config.outside`` (``(M, S)``, e.g. at every sweep
+            of a scene once, then :meth:`SweepBoxes.take`).
+        annotated: ``(M,)`` bool, annotated at this keyframe.
+        nsweeps: ``K``, the build's window length (second axis of the per-instance outputs).
+        config: :class:`GTConfig`.
+        out: where to write the per-point labels (e.g. a shard writer's buffers): C-contiguous
+            ``instance`` ``(N,)`` int32 or int16, ``segment`` ``(N,)`` uint8, ``flow`` ``(N, 3)`` float32,
+            ``flow_valid`` ``(N,)`` bool; None to allocate them (instance int32).
+
+    Returns:
+        :class:`SampleGT` (its per-point arrays are ``out`` when given).
+    """
+    pts = np.asarray(points_W)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"points_W must be (N, >=3), got {pts.shape}")
+    plan = plan_sample_gt(sweep_times_us, global_T_W, tracks, annotated, nsweeps, config)
+    return plan.label(pts, sweep_index, out)
