@@ -338,6 +338,8 @@ class ZipZarrWriter:
         self._raw.close()
 
 
+#: Samples a per-point staging buffer holds when it grows (:meth:`_ChunkStream.reserve`).
+_STAGING_SAMPLES: Final[int] = 3
 #: Leading bytes of an uncompressed chunk tested before the whole chunk is scanned for all zeros.
 _FILL_PROBE_BYTES: Final[int] = 4096
 
@@ -358,34 +360,49 @@ class _ChunkStream:
         self.dtype = np.dtype(dtype)
         self.encoder = codec.encoder(self.dtype, name)
         self.buf = np.full((chunk,) + trailing, fill, dtype=self.dtype.newbyteorder("<"))
+        self.start = 0          # the pending rows are buf[start : start + fill]
         self.fill = 0
         self.n_chunks = 0
         self.suffix = "/0" * len(trailing)
 
+    def _to_front(self) -> None:
+        """Move the pending rows to the front of the staging buffer."""
+        if self.start:
+            self.buf[:self.fill] = self.buf[self.start:self.start + self.fill]
+            self.start = 0
+
     def reserve(self, n: int) -> np.ndarray:
         """A writable ``(n, ...)`` view of the staging rows right after the pending ones; fill (a leading
-        part of) it, then pass that part to :meth:`append`. Valid until the next ``reserve`` or ``append``."""
-        need = self.fill + n
-        if need > self.buf.shape[0]:
-            grown = np.empty((max(need, 2 * self.buf.shape[0]),) + self.trailing, dtype=self.buf.dtype)
-            grown[:self.fill] = self.buf[:self.fill]
-            self.buf = grown
-        return self.buf[self.fill:need]
+        part of) it, then pass that part to :meth:`append`. Valid until the next ``reserve`` or ``append``.
+
+        The buffer holds a few samples: the pending rows move to its front only when the next sample
+        does not fit behind them (not after every sample)."""
+        if self.start + self.fill + n > self.buf.shape[0]:
+            self._to_front()
+            need = self.fill + n
+            if need > self.buf.shape[0]:
+                grown = np.empty((max(_STAGING_SAMPLES * need, 2 * self.buf.shape[0]),) + self.trailing,
+                                 dtype=self.buf.dtype)
+                grown[:self.fill] = self.buf[:self.fill]
+                self.buf = grown
+        at = self.start + self.fill
+        return self.buf[at:at + n]
 
     def append(self, rows: np.ndarray) -> None:
         n = rows.shape[0]
-        if n and rows.dtype == self.buf.dtype and self.fill + n <= self.buf.shape[0] \
-                and rows.ctypes.data == self.buf[self.fill:].ctypes.data:
+        at = self.start + self.fill
+        if n and rows.dtype == self.buf.dtype and at + n <= self.buf.shape[0] \
+                and rows.ctypes.data == self.buf[at:].ctypes.data:
             # Rows produced in place (reserve): encode the full chunks where they lie, keep the rest.
             self.fill += n
             full = self.fill // self.chunk
             for c in range(full):
-                self._write(self.buf[c * self.chunk:(c + 1) * self.chunk])
-            if full:
-                rest = self.fill - full * self.chunk              # < chunk <= full * chunk: no overlap
-                self.buf[:rest] = self.buf[full * self.chunk:self.fill]
-                self.fill = rest
+                a = self.start + c * self.chunk
+                self._write(self.buf[a:a + self.chunk])
+            self.start += full * self.chunk
+            self.fill -= full * self.chunk
             return
+        self._to_front()
         i = 0
         while i < n:
             if self.fill == 0 and n - i >= self.chunk and rows.dtype == self.buf.dtype:
@@ -416,6 +433,7 @@ class _ChunkStream:
     def finish(self) -> int:
         """Write the last partial chunk; returns the number of rows."""
         total = self.n_chunks * self.chunk + self.fill
+        self._to_front()                     # the buffer never holds fewer than a chunk of rows
         if self.fill:
             block = self.buf[:self.chunk]
             block[self.fill:] = self.fill_value  # zarr stores edge chunks at full size

@@ -71,12 +71,17 @@ def test_round_trip_with_edge_and_empty_chunks(tmp_path: Path, chunk: int) -> No
 @pytest.mark.parametrize("chunk", [7, 64, 1000])
 def test_rows_written_into_the_writers_buffers_give_the_same_shard_bytes(tmp_path: Path, chunk: int) -> None:
     # build-infos fills ShardWriter.sample_buffers (no copy of full chunks) and sometimes passes only their
-    # first rows (dropped NaN points); a sample larger than the staging buffer makes it grow. The file must
-    # be byte-identical to giving the writer the same rows as separate arrays.
+    # first rows (dropped NaN points); a sample larger than the staging buffer makes it grow, and the
+    # pending rows move to its front when the next sample does not fit behind them. The file must be
+    # byte-identical to giving the writer the same rows as separate arrays.
     rng = np.random.default_rng(100 + chunk)
     samples = [_sample(rng, 150, 4), _sample(rng, 0, 0), _sample(rng, 2500, 7), _sample(rng, 33, 1),
                _sample(rng, 990, 2)]
     kept = [150, 0, 2400, 33, 990]                     # rows kept of each sample; the others are NaN rows
+    for _ in range(10):                                # many more samples: the buffer is reused, moved, grown
+        n = int(rng.integers(1, 3000))
+        samples.append(_sample(rng, n, 2))
+        kept.append(n - int(rng.integers(0, 3)))
     attrs = {"scene_name": "s", "scene_token": "t", "split": "x", "nsweeps": K, "config_sha256": "0" * 64}
     codec = ShardCodec(point_chunk=chunk, instance_chunk=5)
     digests = []
