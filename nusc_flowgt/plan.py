@@ -11,8 +11,10 @@ sweeps back from the keyframe (0 = keyframe).
 """
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any, Final, Sequence
 
 import numpy as np
 
@@ -219,13 +221,14 @@ def _lidar_chain(nusc: "NuScenes", first_sample_token: str) -> list[dict]:
 
 
 def annotation_velocity(ann: dict, by_token: dict[str, dict], sample_time_us: dict[str, int],
-                        max_time_diff: float = 1.5) -> NDArrayF64 | None:
-    """``(3,)`` m/s velocity of an annotation in the global frame, by the devkit's ``box_velocity`` rule,
-    from records already at hand (None if a ``prev`` / ``next`` annotation is not in ``by_token``).
+                        max_time_diff: float = 1.5) -> tuple[float, float, float] | None:
+    """m/s velocity ``(vx, vy, vz)`` of an annotation in the global frame, by the devkit's ``box_velocity``
+    rule, from records already at hand (None if a ``prev`` / ``next`` annotation is not in ``by_token``).
 
     Centered difference of the ``prev`` and ``next`` annotations (one-sided with only one of them; NaN
     with neither, or when they are more than ``max_time_diff`` s apart, twice that when centered), in
-    the same float64 operations as ``NuScenes.box_velocity``, so the values are equal.
+    the same float64 operations as ``NuScenes.box_velocity`` (Python floats are IEEE float64: the
+    differences and quotients equal numpy's elementwise ones), so the values are equal.
 
     Args:
         ann: a ``sample_annotation`` record. by_token: annotation records by token.
@@ -233,17 +236,20 @@ def annotation_velocity(ann: dict, by_token: dict[str, dict], sample_time_us: di
     """
     has_prev, has_next = ann["prev"] != "", ann["next"] != ""
     if not has_prev and not has_next:
-        return np.array([np.nan, np.nan, np.nan])
+        return _NAN3
     first = by_token.get(ann["prev"]) if has_prev else ann
     last = by_token.get(ann["next"]) if has_next else ann
     if first is None or last is None or first["sample_token"] not in sample_time_us \
             or last["sample_token"] not in sample_time_us:
         return None
-    pos_diff = np.array(last["translation"]) - np.array(first["translation"])
     time_diff = 1e-6 * sample_time_us[last["sample_token"]] - 1e-6 * sample_time_us[first["sample_token"]]
     if time_diff > (2 * max_time_diff if has_prev and has_next else max_time_diff):
-        return np.array([np.nan, np.nan, np.nan])
-    return pos_diff / time_diff
+        return _NAN3
+    (x1, y1, z1), (x0, y0, z0) = last["translation"], first["translation"]
+    return (float(x1) - float(x0)) / time_diff, (float(y1) - float(y0)) / time_diff, (float(z1) - float(z0)) / time_diff
+
+
+_NAN3: Final[tuple[float, float, float]] = (math.nan, math.nan, math.nan)
 
 
 def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> ScenePlan:
@@ -283,13 +289,16 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
     inst_class: list[str] = []
     inst_anns: list[list[dict]] = []
     per_sample_anns: list[list[tuple[dict, int]]] = []
+    det_of: dict[str, str | None] = {}                        # instance token -> detection class
     for rec in samples_rec:
         anns = []
         for ann_tok in rec["anns"]:
             ann = nusc.get("sample_annotation", ann_tok)
-            inst = nusc.get("instance", ann["instance_token"])
-            category = nusc.get("category", inst["category_token"])["name"]
-            det = CATEGORY_TO_DETECTION.get(category)
+            det = det_of.get(ann["instance_token"], "")
+            if det == "":
+                inst = nusc.get("instance", ann["instance_token"])
+                det = det_of[ann["instance_token"]] = CATEGORY_TO_DETECTION.get(
+                    nusc.get("category", inst["category_token"])["name"])
             if det is None:
                 continue
             idx = inst_index.get(ann["instance_token"])
@@ -308,6 +317,14 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
     def velocity(a: dict) -> Any:
         v = annotation_velocity(a, ann_by_token, sample_time_of)
         return nusc.box_velocity(a["token"]) if v is None else v
+
+    @functools.lru_cache(maxsize=None)
+    def attribute_name(token: str) -> str:
+        return nusc.get("attribute", token)["name"]
+
+    @functools.lru_cache(maxsize=None)
+    def visibility_level(token: str) -> str:
+        return nusc.get("visibility", token)["level"]
 
     tracks = []
     for anns in inst_anns:
@@ -334,8 +351,8 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
         vanished.sort(key=lambda i: inst_tokens_list[i])
         attrs, vis = [], []
         for ann, _ in anns:
-            attrs.append(nusc.get("attribute", ann["attribute_tokens"][0])["name"] if ann["attribute_tokens"] else "")
-            vis.append(nusc.get("visibility", ann["visibility_token"])["level"] if ann.get("visibility_token") else "")
+            attrs.append(attribute_name(ann["attribute_tokens"][0]) if ann["attribute_tokens"] else "")
+            vis.append(visibility_level(ann["visibility_token"]) if ann.get("visibility_token") else "")
         samples.append(SamplePlan(
             token=rec["token"], timestamp=int(rec["timestamp"]), index_in_scene=si, chain_index=ci,
             window=window, prev_token=rec["prev"], next_token=rec["next"],
