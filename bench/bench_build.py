@@ -126,13 +126,16 @@ def gt_math_seconds(nusc: Any, dataroot: Path) -> float:
 
     cfg = BuildConfig()
     total = 0.0
-    for plan in make_plans(nusc, cfg.nsweeps):
-        for s in plan.samples:
+    for pi, plan in enumerate(make_plans(nusc, cfg.nsweeps)):
+        for si, s in enumerate(plan.samples):
             arrs = compute_sample_arrays(dataroot, plan, s, cfg)
             tracks = [plan.tracks[i] for i in s.instances]
+            args = (arrs.points["xyz"], arrs.points["sweep_index"], plan.sweep_times_of(s), plan.global_T_W(s),
+                    tracks, s.annotated, cfg.nsweeps, cfg.gt)
+            if pi == si == 0:
+                compute_sample_gt(*args)    # untimed: a first call may compile its kernels (numba's cache)
             c0 = time.process_time()
-            compute_sample_gt(arrs.points["xyz"], arrs.points["sweep_index"], plan.sweep_times_of(s),
-                              plan.global_T_W(s), tracks, s.annotated, cfg.nsweeps, cfg.gt)
+            compute_sample_gt(*args)
             total += time.process_time() - c0
     return total
 

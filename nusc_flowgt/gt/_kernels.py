@@ -461,3 +461,158 @@ def _interleave_into(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], z
         flat[3 * i + 2] = zs[i]
     for i in range(n):
         intensity[i] = ws[i]
+
+
+# ---------------------------------------------------------------- per-box math of one sample (small arrays)
+# Fixed-order float64 sums (no fused multiply-add): the same values on every machine, unlike numpy's
+# batched matrix products, whose summation differs with the CPU's BLAS / SIMD paths.
+
+@numba.njit(cache=True, nogil=True)
+def poses_in_frame(a: npt.NDArray[np.float64], c: npt.NDArray[np.float64], q: npt.NDArray[np.float64],
+                   out: npt.NDArray[np.float64]) -> None:
+    """``out[n] = a @ [R(q[n]) | c[n]]``: poses given by centers and quaternions, moved into ``a``'s frame.
+
+    ``R(q)`` is :func:`~nusc_flowgt.geometry.quat_to_rotmat`'s matrix of ``q / |q|`` (``|q|`` =
+    ``sqrt(((w w + x x) + y y) + z z)``); then ``out_R[i, j] = (a_i0 R_0j + a_i1 R_1j) + a_i2 R_2j`` and
+    ``out_t[i] = ((a_i0 c_0 + a_i1 c_1) + a_i2 c_2) + a_i3``; bottom row ``0 0 0 1``.
+
+    Args:
+        a: ``(4, 4)`` float64 rigid transform ``dst_T_src``. c: ``(n, 3)`` float64 centers in ``src``.
+        q: ``(n, 4)`` float64 quaternions ``(w, x, y, z)`` in ``src``. out: ``(n, 4, 4)`` float64, written.
+    """
+    r = np.empty((3, 3))
+    for n in range(c.shape[0]):
+        w, x, y, z = q[n, 0], q[n, 1], q[n, 2], q[n, 3]
+        norm = np.sqrt(((w * w + x * x) + y * y) + z * z)
+        w, x, y, z = w / norm, x / norm, y / norm, z / norm
+        r[0, 0] = 1 - 2 * (y * y + z * z)
+        r[0, 1] = 2 * (x * y - z * w)
+        r[0, 2] = 2 * (x * z + y * w)
+        r[1, 0] = 2 * (x * y + z * w)
+        r[1, 1] = 1 - 2 * (x * x + z * z)
+        r[1, 2] = 2 * (y * z - x * w)
+        r[2, 0] = 2 * (x * z - y * w)
+        r[2, 1] = 2 * (y * z + x * w)
+        r[2, 2] = 1 - 2 * (x * x + y * y)
+        for i in range(3):
+            for j in range(3):
+                out[n, i, j] = (a[i, 0] * r[0, j] + a[i, 1] * r[1, j]) + a[i, 2] * r[2, j]
+            out[n, i, 3] = ((a[i, 0] * c[n, 0] + a[i, 1] * c[n, 1]) + a[i, 2] * c[n, 2]) + a[i, 3]
+        out[n, 3, 0] = 0.0
+        out[n, 3, 1] = 0.0
+        out[n, 3, 2] = 0.0
+        out[n, 3, 3] = 1.0
+
+
+@numba.njit(cache=True, nogil=True)
+def rectify_into(t: npt.NDArray[np.float64], valid: npt.NDArray[np.bool_], out: npt.NDArray[np.float64]) -> None:
+    """``out[m, k] = t[m, 0] @ inv(t[m, k])`` where ``valid[m, k]`` (and ``k > 0``), else the identity.
+
+    With ``A = t[m, 0]``, ``B = t[m, k]`` rigid: ``R_ij = (A_i0 B_j0 + A_i1 B_j1) + A_i2 B_j2``
+    (``A_R B_R^T``) and ``t_i = A_i3 - ((R_i0 B_03 + R_i1 B_13) + R_i2 B_23)``; bottom row ``0 0 0 1``.
+
+    Args:
+        t: ``(M, K, 4, 4)`` float64 rigid transforms. valid: ``(M, K)`` bool. out: ``(M, K, 4, 4)`` float64, written.
+    """
+    for m in range(t.shape[0]):
+        for k in range(t.shape[1]):
+            for i in range(4):
+                for j in range(4):
+                    out[m, k, i, j] = 1.0 if i == j else 0.0
+            if k == 0 or not valid[m, k]:
+                continue
+            for i in range(3):
+                for j in range(3):
+                    out[m, k, i, j] = (t[m, 0, i, 0] * t[m, k, j, 0] + t[m, 0, i, 1] * t[m, k, j, 1]) \
+                        + t[m, 0, i, 2] * t[m, k, j, 2]
+            for i in range(3):
+                out[m, k, i, 3] = t[m, 0, i, 3] - ((out[m, k, i, 0] * t[m, k, 0, 3] + out[m, k, i, 1] * t[m, k, 1, 3])
+                                                   + out[m, k, i, 2] * t[m, k, 2, 3])
+
+
+@numba.njit(cache=True, nogil=True)
+def flow_table_into(mot: npt.NDArray[np.float64], valid: npt.NDArray[np.bool_], ref: npt.NDArray[np.float64],
+                    noise: float, table: npt.NDArray[np.float32]) -> None:
+    """The flow table of :func:`~nusc_flowgt.gt.labels._flow_table`, row by row.
+
+    Row ``r``: ``q = float64(float32(ref[r]))``, ``A = R - I``, ``delta_i = ((A_i0 q_0 + A_i1 q_1) + A_i2 q_2)
+    + t_i``; each of ``A`` (row-major, 9) and ``delta`` (3) with ``|value| < noise`` set to 0, all 12 set to
+    0 where not ``valid[r]``; then ``table[r] = float32(A, delta, q, any of the 12 != 0)``.
+
+    Args:
+        mot: ``(R, 4, 4)`` float64. valid: ``(R,)`` bool. ref: ``(R, 3)`` float64. noise: see above.
+        table: ``(R, 16)`` float32, written.
+    """
+    coef = np.empty(12)
+    q = np.empty(3)
+    for r in range(mot.shape[0]):
+        for i in range(3):
+            q[i] = np.float64(np.float32(ref[r, i]))
+        for i in range(3):
+            for j in range(3):
+                coef[3 * i + j] = mot[r, i, j] - (1.0 if i == j else 0.0)
+        for i in range(3):
+            coef[9 + i] = ((coef[3 * i] * q[0] + coef[3 * i + 1] * q[1]) + coef[3 * i + 2] * q[2]) + mot[r, i, 3]
+        moving = False
+        for i in range(12):
+            if not valid[r] or abs(coef[i]) < noise:
+                coef[i] = 0.0
+            moving |= coef[i] != 0.0
+            table[r, i] = coef[i]
+        for i in range(3):
+            table[r, 12 + i] = q[i]
+        table[r, 15] = 1.0 if moving else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def grid_layout(c: npt.NDArray[np.float64], r: npt.NDArray[np.float64], he: npt.NDArray[np.float64], pad: float,
+                min_cell: float, max_cells: int, box: npt.NDArray[np.float64]
+                ) -> tuple[float, float, float, int, int, npt.NDArray[np.int64], npt.NDArray[np.int64],
+                           npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """The layout of a prefilter grid (``_BoxGrid.build`` of :mod:`~nusc_flowgt.gt.labels`) of ``B`` boxes.
+
+    Each box's BEV half extents ``ex = ((|r_00| he_0 + |r_01| he_1) + |r_02| he_2) + pad`` (``ey`` with row 1);
+    the grid spans ``x0 = min(c_x - ex) .. x1 = max(c_x + ex)`` (``y`` alike) with cells of
+    ``cs = max(min_cell, sqrt((x1 - x0) (y1 - y0) / max_cells))``, ``nx = (x1 - x0) // cs + 1`` (``ny``
+    alike); box ``b`` covers cells ``ix0 = floor((c_x - ex - x0) / cs) + 1 .. ix1 = min(floor((c_x + ex - x0)
+    / cs) + 1, nx)`` (``iy`` alike).
+
+    Args:
+        c: ``(B, 3)``, r: ``(B, 3, 3)`` (``frame_R_box``), he: ``(B, 3)`` float64 centers, rotations and
+            enlarged half extents; ``B >= 1``. pad: m added to ``ex`` / ``ey``. min_cell: m. max_cells: cells
+            per group at most (about).
+        box: ``(B, 16)`` float64, written: rows ``c, R^T row-major, he, 0`` (the kernels' box table).
+
+    Returns:
+        ``x0, y0, cs, nx, ny`` and ``(B,)`` int64 ``ix0, ix1, iy0, iy1``.
+    """
+    nb = c.shape[0]
+    ex = np.empty(nb)
+    ey = np.empty(nb)
+    x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
+    for b in range(nb):
+        ex[b] = ((abs(r[b, 0, 0]) * he[b, 0] + abs(r[b, 0, 1]) * he[b, 1]) + abs(r[b, 0, 2]) * he[b, 2]) + pad
+        ey[b] = ((abs(r[b, 1, 0]) * he[b, 0] + abs(r[b, 1, 1]) * he[b, 1]) + abs(r[b, 1, 2]) * he[b, 2]) + pad
+        x0 = min(x0, c[b, 0] - ex[b])
+        x1 = max(x1, c[b, 0] + ex[b])
+        y0 = min(y0, c[b, 1] - ey[b])
+        y1 = max(y1, c[b, 1] + ey[b])
+        for a in range(3):
+            box[b, a] = c[b, a]
+            box[b, 12 + a] = he[b, a]
+            for j in range(3):
+                box[b, 3 + 3 * a + j] = r[b, j, a]
+        box[b, 15] = 0.0
+    cs = max(min_cell, np.sqrt((x1 - x0) * (y1 - y0) / max_cells))
+    nx = int((x1 - x0) // cs) + 1
+    ny = int((y1 - y0) // cs) + 1
+    ix0 = np.empty(nb, dtype=np.int64)
+    ix1 = np.empty(nb, dtype=np.int64)
+    iy0 = np.empty(nb, dtype=np.int64)
+    iy1 = np.empty(nb, dtype=np.int64)
+    for b in range(nb):
+        ix0[b] = int(np.floor((c[b, 0] - ex[b] - x0) / cs)) + 1
+        ix1[b] = min(int(np.floor((c[b, 0] + ex[b] - x0) / cs)) + 1, nx)
+        iy0[b] = int(np.floor((c[b, 1] - ey[b] - y0) / cs)) + 1
+        iy1[b] = min(int(np.floor((c[b, 1] + ey[b] - y0) / cs)) + 1, ny)
+    return x0, y0, cs, nx, ny, ix0, ix1, iy0, iy1

@@ -41,7 +41,7 @@ import numpy.typing as npt
 from nusc_flowgt._types import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayFloat, NDArrayInt, NDArrayU8
 from nusc_flowgt.constants import BoxSource, Segment
 from nusc_flowgt.errors import FlowGTError
-from nusc_flowgt.geometry import inv_transform, make_transform, quat_to_rotmat, yaw_from_rotmat
+from nusc_flowgt.geometry import inv_transform, yaw_from_rotmat
 from nusc_flowgt.gt import _kernels
 from nusc_flowgt.gt.interp import INTERP_METHODS, OUTSIDE_POLICIES, PackedTracks, SweepBoxes, Track
 
@@ -274,26 +274,16 @@ class _BoxGrid:
               groups: int) -> _BoxGrid:
         """Grid of boxes ``c, r, half`` (``(B, ...)`` float64) enlarged by ``margin``, of groups ``box_g``
         ``(B,)`` in ``[0, groups)``."""
-        he = half + margin
-        # BEV half extents of the rotated enlarged boxes, padded so that the rounding of a point's
-        # cell can never drop a box it lies in.
-        ex = np.sum(np.abs(r[:, 0, :]) * he, axis=1) + CELL_PAD_M
-        ey = np.sum(np.abs(r[:, 1, :]) * he, axis=1) + CELL_PAD_M
-        x0, x1 = float(np.min(c[:, 0] - ex)), float(np.max(c[:, 0] + ex))
-        y0, y1 = float(np.min(c[:, 1] - ey)), float(np.max(c[:, 1] + ey))
-        cs = max(MIN_CELL_M, math.sqrt((x1 - x0) * (y1 - y0) / MAX_CELLS_PER_GROUP))
-        nx = int((x1 - x0) // cs) + 1
-        ny = int((y1 - y0) // cs) + 1
-        nyb = ny + 2
-        ncell = (nx + 2) * nyb
-        # Cells covered by each box's bounding rectangle (ascending box in each cell: ties go to the lower m).
-        ix0 = np.floor((c[:, 0] - ex - x0) / cs).astype(np.int64) + 1
-        ix1 = np.minimum(np.floor((c[:, 0] + ex - x0) / cs).astype(np.int64) + 1, nx)
-        iy0 = np.floor((c[:, 1] - ey - y0) / cs).astype(np.int64) + 1
-        iy1 = np.minimum(np.floor((c[:, 1] + ey - y0) / cs).astype(np.int64) + 1, ny)
+        he = np.ascontiguousarray(half + margin)
+        # BEV bounding rectangles of the rotated enlarged boxes, padded so that the rounding of a point's
+        # cell can never drop a box it lies in; the cells each covers (ascending box in each cell: ties
+        # go to the lower m).
+        box = np.empty((c.shape[0], 16))
+        x0, y0, cs, nx, ny, ix0, ix1, iy0, iy1 = _kernels.grid_layout(
+            np.ascontiguousarray(c), np.ascontiguousarray(r), he, CELL_PAD_M, MIN_CELL_M, MAX_CELLS_PER_GROUP, box)
+        ncell = (nx + 2) * (ny + 2)
         cell_box, multi_start, multi_box = _kernels.grid_cells(ix0, ix1, iy0, iy1, np.asarray(box_g, dtype=np.int64),
                                                                ny, ncell, groups)
-        box = np.concatenate([c, r.transpose(0, 2, 1).reshape(-1, 9), he, np.zeros((c.shape[0], 1))], axis=1)
         return cls(x0=x0 - cs, y0=y0 - cs, cell=cs, nx=nx, ny=ny, groups=groups,
                    group_offset=(np.minimum(np.arange(256), groups) * ncell).astype(np.int64), cell_box=cell_box,
                    multi_start=multi_start, multi_box=multi_box, box=box, margin=margin)
@@ -316,17 +306,16 @@ def rectification_transforms(W_T_O: NDArrayFloat, valid: NDArrayBool) -> NDArray
         valid: ``(M, K)`` bool, where the transform is defined and valid.
 
     Returns:
-        ``(M, K, 4, 4)`` float64, the identity where ``valid`` is False.
+        ``(M, K, 4, 4)`` float64, the identity where ``valid`` is False. The rigid inverse and the product
+        are fixed-order float64 sums (:func:`~nusc_flowgt.gt._kernels.rectify_into`): the same values on
+        every machine.
     """
-    t = np.asarray(W_T_O, dtype=np.float64)
-    m, k = t.shape[:2]
-    out = np.broadcast_to(np.eye(4), (m, k, 4, 4)).copy()
-    v = np.asarray(valid, dtype=bool)
-    if np.any(v):
-        mi, ki = np.nonzero(v)
-        out[mi, ki] = t[mi, 0] @ inv_transform(t[mi, ki])
-        out[mi, ki, 3] = (0.0, 0.0, 0.0, 1.0)
-    out[:, 0] = np.eye(4)
+    t = np.ascontiguousarray(W_T_O, dtype=np.float64)
+    v = np.ascontiguousarray(valid, dtype=bool)
+    if t.ndim != 4 or t.shape[2:] != (4, 4) or v.shape != t.shape[:2]:
+        raise ValueError(f"need W_T_O (M, K, 4, 4) and valid (M, K), got {t.shape} and {v.shape}")
+    out = np.empty_like(t)
+    _kernels.rectify_into(t, v, out)     # rigid inverse; fixed-order sums (see the kernel)
     return out
 
 
@@ -413,19 +402,17 @@ def _flow_table(motions: NDArrayFloat, motion_valid: NDArrayBool, ref: NDArrayFl
     Returns:
         ``(M * K, 16)`` float32 rows ``R - I`` (row-major), ``R q + t - q`` (entries under
         :data:`FLOW_NOISE` set to 0; all 0 where not valid), ``q``, and 1 where a coefficient is
-        not 0 (else the flow is exactly 0); ``(M * K,)`` bool validity.
+        not 0 (else the flow is exactly 0); ``(M * K,)`` bool validity. Computed in float64 row by row,
+        as :func:`~nusc_flowgt.gt._kernels.flow_table_into` gives the operations.
     """
-    mot = np.asarray(motions, dtype=np.float64).reshape(-1, 4, 4)
-    # q as float32 holds it (the same q in both terms: p - q is then exact for p near q).
-    q = np.asarray(ref, dtype=np.float64).reshape(-1, 3).astype(np.float32).astype(np.float64)
-    mv = np.asarray(motion_valid, dtype=bool).reshape(-1)
-    a = mot[:, :3, :3] - np.eye(3)
-    delta = np.einsum("mij,mj->mi", a, q) + mot[:, :3, 3]
-    coef = np.concatenate([a.reshape(-1, 9), delta], axis=1)
-    coef[np.abs(coef) < FLOW_NOISE] = 0.0        # a static box's R is I up to rounding: its flow is exactly 0
-    coef[~mv] = 0.0
-    table = np.concatenate([coef, q, coef.any(axis=1, keepdims=True)], axis=1)
-    return table.astype(np.float32), mv
+    mot = np.ascontiguousarray(motions, dtype=np.float64).reshape(-1, 4, 4)
+    mv = np.ascontiguousarray(motion_valid, dtype=bool).reshape(-1)
+    # q as float32 holds it (the same q in both terms: p - q is then exact for p near q). A static box's R
+    # is I up to rounding: coefficients under FLOW_NOISE are 0, so its flow is exactly 0.
+    q = np.ascontiguousarray(ref, dtype=np.float64).reshape(-1, 3)
+    table = np.empty((mot.shape[0], 16), dtype=np.float32)
+    _kernels.flow_table_into(mot, mv, q, FLOW_NOISE, table)
+    return table, mv
 
 
 def _label_outputs(n: int, out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None
@@ -596,7 +583,10 @@ def plan_sample_gt(sweep_times_us: NDArrayInt, global_T_W: NDArrayFloat,
             packed = tracks if isinstance(tracks, PackedTracks) else PackedTracks.from_tracks(tracks, config.interp)
             c_g, q_g, size, src = packed.boxes_at(times, config.interp, config.outside)
         W_T_g = inv_transform(g_T_w)
-        W_T_O[:, :s] = W_T_g @ make_transform(quat_to_rotmat(q_g), c_g)
+        poses = np.empty((m * s, 4, 4))
+        _kernels.poses_in_frame(W_T_g, np.ascontiguousarray(c_g, dtype=np.float64).reshape(-1, 3),
+                                np.ascontiguousarray(q_g, dtype=np.float64).reshape(-1, 4), poses)
+        W_T_O[:, :s] = poses.reshape(m, s, 4, 4)                  # W_T_g @ global_T_O
         source[:, :s] = src
         boxes_sweep[:, :s, :3] = W_T_O[:, :s, :3, 3]
         boxes_sweep[:, :s, 3:6] = size
