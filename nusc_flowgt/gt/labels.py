@@ -30,6 +30,7 @@ Instances and validity (the policy for objects that appear or vanish):
 """
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -189,7 +190,7 @@ def assign_points_to_boxes(points: NDArrayFloat, group: NDArrayInt, centers: NDA
     grid, box_id = _box_grid(centers, rotations, half_extents, valid, margin,
                              np.repeat(np.arange(m, dtype=np.int32), g_count).reshape(m, g_count))
     if grid is not None and n:
-        _kernels.member_boxes(pts, grp, *grid.kernel_args(), box_id, out)
+        _kernels.member_boxes(pts, grp, *grid.kernel_args, box_id, out)
     return out
 
 
@@ -288,8 +289,9 @@ class _BoxGrid:
                    group_offset=(np.minimum(np.arange(256), groups) * ncell).astype(np.int64), cell_box=cell_box,
                    multi_start=multi_start, multi_box=multi_box, box=box, margin=margin)
 
+    @functools.cached_property
     def kernel_args(self) -> tuple[object, ...]:
-        """The grid arguments of :func:`~nusc_flowgt.gt._kernels.member_boxes` (``grid`` .. ``tie``)."""
+        """The grid arguments of :func:`~nusc_flowgt.gt._kernels.member_boxes` (``grid`` .. ``tie``), made once."""
         return (np.array([self.x0, self.y0, self.cell, self.nx + 1, self.ny + 1], dtype=np.float64), self.ny,
                 self.group_offset, self.cell_box, self.multi_start, self.multi_box, self.box, self.margin,
                 TIE_TOLERANCE_M)
@@ -471,7 +473,7 @@ class LabelPlan:
         if self.grid is None:
             return _EMPTY_GRID, 0, 0, _EMPTY_CELLS
         g = self.grid
-        return g.kernel_args()[0], g.ny, int(g.group_offset[k]), g.cell_box
+        return g.kernel_args[0], g.ny, int(g.group_offset[k]), g.cell_box
 
     def label(self, points_W: NDArrayFloat, sweep_index: NDArrayInt,
               out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> SampleGT:
@@ -494,7 +496,7 @@ class LabelPlan:
         kpts = _kernel_points(pts)
         entries = np.full(n, -1, dtype=np.int32)
         if self.grid is not None and n:
-            _kernels.cell_entries(kpts, _kernel_groups(sweep, self.nsweeps), *self.grid.kernel_args()[:4], entries)
+            _kernels.cell_entries(kpts, _kernel_groups(sweep, self.nsweeps), *self.grid.kernel_args[:4], entries)
         box_points = self.new_counts()
         self.label_into(kpts, entries, labels, box_points)
         return self.result(labels, box_points)
@@ -524,7 +526,7 @@ class LabelPlan:
             flow[:] = 0
             flow_valid[:] = True
             return
-        _kernels.labels_from_entries(points, entries, *self.grid.kernel_args()[4:], self.box_id, self.instance_of,
+        _kernels.labels_from_entries(points, entries, *self.grid.kernel_args[4:], self.box_id, self.instance_of,
                                      self.segment_of, self.table, self.flat_valid, instance, segment, flow, flow_valid,
                                      box_points)
 
