@@ -318,11 +318,11 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
         v = annotation_velocity(a, ann_by_token, sample_time_of)
         return nusc.box_velocity(a["token"]) if v is None else v
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def attribute_name(token: str) -> str:
         return nusc.get("attribute", token)["name"]
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def visibility_level(token: str) -> str:
         return nusc.get("visibility", token)["level"]
 

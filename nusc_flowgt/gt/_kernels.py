@@ -1,18 +1,21 @@
-"""Compiled (numba) per-point passes of a build: membership, labels and flows
-(:mod:`nusc_flowgt.gt.labels`), and moving a sweep's points to W (:func:`sweep_to_W`, used by
-:mod:`nusc_flowgt.build`).
+"""Compiled (numba) passes of a build: membership, labels and flows (:mod:`nusc_flowgt.gt.labels`),
+moving a sweep's points to W and finding their cells (:func:`sweep_to_W`, used by
+:mod:`nusc_flowgt.build`), and the per-box math of one sample (poses in W, rectification transforms,
+flow table, grid layout), which numpy's many small-array calls made slow.
 
-Plain loops over the points, no temporaries per point. The arithmetic is plain IEEE float64 /
-float32 in a fixed order (no ``fastmath``, so no reassociation and no fused multiply-add; no
-``parallel``): the results are the same on every machine and equal, operation by operation, to the
-formulas in the docstrings.
+Plain loops, no temporaries per point. The arithmetic is plain IEEE float64 / float32 in a fixed
+order (no ``fastmath``, so no reassociation and no fused multiply-add; no ``parallel``): the results
+are the same on every machine and equal, operation by operation, to the formulas in the docstrings.
+Loops the compiler can turn into SIMD code are kept simple and in functions of their own (rows split
+into columns, fills, gathers): compiled into one function with branchy loops, they run several times
+slower (measured).
 
 The callers fix the dtypes, so few signatures are compiled: points ``(N, D >= 3)`` C-contiguous
 float32 or float64 (one signature each), everything else one dtype as documented. Compiled code is
 cached in ``__pycache__`` (``cache=True``): a new process loads it instead of compiling it.
 
-The definitions (membership rule, flow formula) live in :mod:`nusc_flowgt.gt.labels`; this module
-holds only their loops.
+The definitions (membership rule, flow formula, rectification) live in :mod:`nusc_flowgt.gt.labels`;
+this module holds only their loops.
 """
 from __future__ import annotations
 
