@@ -7,8 +7,8 @@ Plain loops, no temporaries per point. The arithmetic is plain IEEE float64 / fl
 order (no ``fastmath``, so no reassociation and no fused multiply-add; no ``parallel``): the results
 are the same on every machine and equal, operation by operation, to the formulas in the docstrings.
 Loops the compiler can turn into SIMD code are kept simple and in functions of their own (rows split
-into columns, fills, gathers): compiled into one function with branchy loops, they run several times
-slower (measured).
+into columns, fills, gathers): merged with each other or with branchy loops, they ran up to several
+times slower (measured).
 
 The callers fix the dtypes, so few signatures are compiled: points ``(N, D >= 3)`` C-contiguous
 float32 or float64 (one signature each), everything else one dtype as documented. Compiled code is
@@ -379,8 +379,8 @@ def sweep_to_W(raw: npt.NDArray[np.float32], rot: npt.NDArray[np.float32], trans
     return j
 
 
-# The loops of sweep_to_W are separate functions: each then compiles to SIMD code (compiled as one
-# function they ran about 1.7 times slower, measured).
+# The loops of sweep_to_W are separate functions, each simple enough to compile to SIMD code (the cell
+# lookup written as one loop, key and gather together, ran about 3 times slower than the two loops, measured).
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _column_keys(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], n: int, grid: npt.NDArray[np.float64],
                  ny: int, key0: int, key: NDArrayI32) -> None:
