@@ -142,7 +142,7 @@ def labels_from_entries(pts: npt.NDArray[np.floating], entry: NDArrayI32, multi_
                         segment: npt.NDArray[np.uint8], flow: npt.NDArray[np.float32],
                         flow_valid: npt.NDArray[np.bool_], box_points: npt.NDArray[np.int64]) -> None:
     """The membership of :func:`member_boxes` from each point's cell entry, and the labels of every point
-    from its box: background first for all (:func:`_background_into`), then :func:`_member_into` for the
+    from its box: background first for all (:func:`background_into`), then :func:`_member_into` for the
     points inside a box (only those whose cell lists candidates are tested).
 
     Args:
@@ -154,7 +154,7 @@ def labels_from_entries(pts: npt.NDArray[np.floating], entry: NDArrayI32, multi_
         instance: ``(N,)`` int32 or int16, segment: ``(N,)`` uint8, flow: ``(N, 3)`` float32 C-contiguous,
             flow_valid: ``(N,)`` bool, written. box_points: ``(MK,)`` int64, incremented.
     """
-    _background_into(instance, segment, flow, flow_valid)
+    background_into(instance, segment, flow, flow_valid)
     _members_into(pts, entry, multi_start, multi_box, box, margin, tie, box_id, instance_of, segment_of, table,
                   motion_valid, instance, segment, flow, flow_valid, box_points)
 
@@ -162,9 +162,9 @@ def labels_from_entries(pts: npt.NDArray[np.floating], entry: NDArrayI32, multi_
 # The two passes of labels_from_entries are separate functions: compiled as one, the member loop runs
 # several times slower (measured), and each fill loop here compiles to wide stores.
 @numba.njit(cache=True, nogil=True)
-def _background_into(instance: NDArrayI32, segment: npt.NDArray[np.uint8], flow: npt.NDArray[np.float32],
+def background_into(instance: NDArrayI32, segment: npt.NDArray[np.uint8], flow: npt.NDArray[np.float32],
                      flow_valid: npt.NDArray[np.bool_]) -> None:
-    """Every point background: instance -1, segment 0, flow 0, flow valid."""
+    """Every point background: instance -1, segment 0, flow 0, flow valid (``flow`` C-contiguous)."""
     n = instance.shape[0]
     for i in range(n):
         instance[i] = -1

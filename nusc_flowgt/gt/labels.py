@@ -443,9 +443,9 @@ class LabelPlan:
     already in W.
 
     Attributes:
-        sweeps: ``S``, sweeps of the window. nsweeps: ``K``.
+        sweeps: ``S``, sweeps of the window.
         motions, motion_valid, boxes_sweep, box_source, dynamic, displacement: as :class:`SampleGT`
-            (``motions`` float64 here).
+            (``motions`` float64 here; ``K`` = ``motion_valid.shape[1]``).
         grid: the prefilter grid of the boxes (:class:`_BoxGrid`), None when there is no box.
         box_id: ``(B,)`` int32 flat ``m * K + k`` of each grid box. instance_of: ``(M * K,)`` int32,
             segment_of: ``(M * K,)`` uint8, what a member point of ``(m, k)`` gets. table: ``(M * K, 16)``
@@ -453,7 +453,6 @@ class LabelPlan:
     """
 
     sweeps: int
-    nsweeps: int
     motions: NDArrayF64
     motion_valid: NDArrayBool
     boxes_sweep: NDArrayF64
@@ -496,7 +495,7 @@ class LabelPlan:
         kpts = _kernel_points(pts)
         entries = np.full(n, -1, dtype=np.int32)
         if self.grid is not None and n:
-            _kernels.cell_entries(kpts, _kernel_groups(sweep, self.nsweeps), *self.grid.kernel_args[:4], entries)
+            _kernels.cell_entries(kpts, _kernel_groups(sweep, self.motion_valid.shape[1]), *self.grid.kernel_args[:4], entries)
         box_points = self.new_counts()
         self.label_into(kpts, entries, labels, box_points)
         return self.result(labels, box_points)
@@ -520,11 +519,8 @@ class LabelPlan:
             box_points: from :meth:`new_counts`, incremented by the points of each box.
         """
         instance, segment, flow, flow_valid = out
-        if self.grid is None or points.shape[0] == 0:                   # every point is background
-            instance[:] = -1
-            segment[:] = Segment.BACKGROUND
-            flow[:] = 0
-            flow_valid[:] = True
+        if self.grid is None:                                             # every point is background
+            _kernels.background_into(instance, segment, flow, flow_valid)
             return
         _kernels.labels_from_entries(points, entries, *self.grid.kernel_args[4:], self.box_id, self.instance_of,
                                      self.segment_of, self.table, self.flat_valid, instance, segment, flow, flow_valid,
@@ -614,7 +610,7 @@ def plan_sample_gt(sweep_times_us: NDArrayInt, global_T_W: NDArrayFloat,
     instance_of = np.repeat(np.arange(m, dtype=np.int32), k_all)
     segment_of = np.repeat(np.where(dynamic, Segment.DYNAMIC_FG, Segment.STATIC_FG).astype(np.uint8), k_all)
     table, flat_valid = _flow_table(motions, motion_valid, W_T_O[..., :3, 3])
-    return LabelPlan(sweeps=s, nsweeps=k_all, motions=motions, motion_valid=motion_valid, boxes_sweep=boxes_sweep,
+    return LabelPlan(sweeps=s, motions=motions, motion_valid=motion_valid, boxes_sweep=boxes_sweep,
                      box_source=source, dynamic=dynamic, displacement=displacement, grid=grid, box_id=box_id,
                      instance_of=instance_of, segment_of=segment_of, table=table, flat_valid=flat_valid)
 
