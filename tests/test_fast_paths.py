@@ -381,6 +381,24 @@ def test_cell_entries_found_while_moving_sweeps_to_W_give_the_labels_of_the_plai
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
 
 
+def test_poses_in_frame_uses_quat_to_rotmat_exactly_and_moves_poses_into_the_frame() -> None:
+    """The kernel has its own copy of ``quat_to_rotmat``'s formula: with the identity frame its rotations must
+    equal ``quat_to_rotmat`` to the bit (unnormalised quaternions included), and with a real frame the poses
+    must be ``a @ [R | c]``."""
+    from nusc_flowgt.gt import _kernels
+
+    rng = np.random.default_rng(31)
+    q = rng.normal(size=(200, 4)) * rng.uniform(0.5, 3.0, (200, 1))       # not unit: normalised by both
+    c = rng.uniform(-500, 500, (200, 3))
+    out = np.full((200, 4, 4), np.nan)
+    _kernels.poses_in_frame(np.eye(4), c, q, out)
+    assert np.array_equal(out[:, :3, :3], quat_to_rotmat(q)) and np.array_equal(out[:, :3, 3], c)
+    assert np.array_equal(out[:, 3], np.tile([0.0, 0.0, 0.0, 1.0], (200, 1)))
+    a = make_transform(quat_to_rotmat(quat_from_yaw(0.7)), [612.0, 1804.5, 1.9])
+    _kernels.poses_in_frame(a, c, q, out)
+    np.testing.assert_allclose(out, a @ make_transform(quat_to_rotmat(q), c), rtol=0, atol=1e-12)
+
+
 def _write_shard(path: Path, samples: int, codec: ShardCodec) -> tuple[str, list[dict[str, np.ndarray]]]:
     rng = np.random.default_rng(samples)
     k = 3
