@@ -4,16 +4,32 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
+EXTRAS=${EXTRAS:-test}
+stamp=.venv/.installed-$( (cat pyproject.toml scripts/setup.sh; echo "$EXTRAS") | sha256sum | cut -c1-16)
+if [ -f "$stamp" ]; then
+  exit 0
+fi
+# The environment takes about 2.1 GB (torch 0.75, ray 0.25, pyarrow, llvmlite, scipy, opencv). Say so plainly
+# before pip fails half-way with "No space left on device".
+need_mb=2600
+free_mb=$(df -Pm . | awk 'NR==2 {print $4}')
+if [ -n "$free_mb" ] && [ "$free_mb" -lt "$need_mb" ]; then
+  echo "setup: only ${free_mb} MB free on $(df -P . | awk 'NR==2 {print $6}'), the environment needs about ${need_mb} MB" >&2
+  df -h . "${TMPDIR:-/tmp}" >&2 || true
+  exit 1
+fi
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
-EXTRAS=${EXTRAS:-test}
-stamp=.venv/.installed-$( (cat pyproject.toml scripts/setup.sh; echo "$EXTRAS") | sha256sum | cut -c1-16)
-if [ ! -f "$stamp" ]; then
-  .venv/bin/python -m pip install --quiet --upgrade pip
-  # torch first, pinned: an open range would pull a multi-GB CUDA build on a CPU machine.
-  .venv/bin/python -m pip install --quiet "torch==2.13.0"
-  .venv/bin/python -m pip install --quiet -e ".[$EXTRAS]"
-  rm -f .venv/.installed-*
-  touch "$stamp"
-fi
+# No pip cache: it would keep a second copy of every downloaded wheel. Temporary files go beside the venv,
+# on the same disk, rather than to a /tmp that may be small.
+export PIP_NO_CACHE_DIR=1
+mkdir -p .venv/.tmp
+export TMPDIR="$PWD/.venv/.tmp"
+.venv/bin/python -m pip install --quiet --upgrade pip
+# torch first, pinned: an open range would pull a multi-GB CUDA build on a CPU machine.
+.venv/bin/python -m pip install --quiet "torch==2.13.0"
+.venv/bin/python -m pip install --quiet -e ".[$EXTRAS]"
+rm -rf .venv/.tmp
+rm -f .venv/.installed-*
+touch "$stamp"
