@@ -37,6 +37,7 @@ from nusc_flowgt import __version__
 from nusc_flowgt.constants import PCD_BIN_POINT_BYTES
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.executor import ExecutorConfig, emit, run_tasks
+from nusc_flowgt.geometry import matmul
 from nusc_flowgt.gt import GTConfig, PackedTracks, SweepBoxes, plan_sample_gt
 from nusc_flowgt.gt._kernels import sweep_to_W
 from nusc_flowgt.io import (ShardCodec, ShardWriter, prefetch, read_pcd_bin, read_shard_index, remove_path,
@@ -474,7 +475,7 @@ def _infos_rows(plan: ScenePlan, shard_rel: str, index: dict[str, Any], skip: se
         g_T_w = plan.global_T_W(sample)
         a = len(sample.ann_tokens)
         v = len(sample.vanished)
-        vel_w = sample.velocity_global @ g_T_w[:3, :3]  # rotate only: v_W = W_R_global @ v_global
+        vel_w = matmul(sample.velocity_global, g_T_w[:3, :3])  # rotate only: v_W = W_R_global @ v_global
         vel = np.concatenate([vel_w, np.full((v, 3), np.nan)]).astype(np.float32)
         inst = sample.instances
         rows.append({

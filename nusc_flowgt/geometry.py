@@ -8,12 +8,37 @@ Conventions (DESIGN.md section 2):
 * Quaternions are ``(..., 4)`` arrays in nuScenes order ``(w, x, y, z)``.
 * Boxes are ``(x, y, z, w, l, h, yaw)``: center, nuScenes size (width along the box's y axis,
   length along its x axis, height along z), heading about z.
+
+Same bits on every machine: products of matrices are :func:`matmul` (elementwise multiplies and adds
+in a fixed order) rather than ``@`` / ``einsum``, whose BLAS kernels are chosen per CPU (OpenBLAS
+picks Haswell, SkylakeX, Zen, ... code that sums in other orders, with or without FMA); and the
+transcendental functions of the build's path come from :mod:`nusc_flowgt._libm` (the C library's,
+value by value) rather than numpy's, which on CPUs with AVX-512 switch to SIMD approximations that
+differ in the last bit.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from nusc_flowgt._libm import arccos, arctan2, sin
 from nusc_flowgt._types import NDArrayF64, NDArrayFloat
+
+
+def matmul(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayF64:
+    """``a @ b`` of ``(..., n, k)`` and ``(..., k, m)`` float64 matrices (batch axes broadcast), each
+    entry summed as ``((a0 b0 + a1 b1) + a2 b2) + ...``: the same bits on every CPU (no BLAS, no FMA).
+
+    Returns:
+        ``(..., n, m)`` float64.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.ndim < 2 or b.ndim < 2 or a.shape[-1] != b.shape[-2]:
+        raise ValueError(f"matmul of shapes {a.shape} and {b.shape}")
+    out = a[..., :, 0, None] * b[..., None, 0, :]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., :, j, None] * b[..., None, j, :]
+    return out
 
 
 def quat_to_rotmat(q: NDArrayFloat) -> NDArrayF64:
@@ -96,9 +121,7 @@ def quat_from_yaw(yaw: NDArrayFloat | float) -> NDArrayF64:
 def yaw_from_rotmat(r: NDArrayFloat) -> NDArrayF64:
     """Heading about z of ``(..., 3, 3)`` rotations: the angle of the rotated x axis in the xy plane."""
     r = np.asarray(r, dtype=np.float64)
-    # Contiguous operands: on strided views numpy's SIMD arctan2 gives results that differ in the
-    # last bit from call to call (memory-layout dependent), which breaks byte-identical builds.
-    return np.arctan2(np.ascontiguousarray(r[..., 1, 0]), np.ascontiguousarray(r[..., 0, 0]))
+    return arctan2(r[..., 1, 0], r[..., 0, 0])
 
 
 def yaw_from_quat(q: NDArrayFloat) -> NDArrayF64:
@@ -131,7 +154,7 @@ def inv_transform(t: NDArrayFloat) -> NDArrayF64:
     """Inverse of rigid ``(..., 4, 4)`` transforms (``src_T_dst`` from ``dst_T_src``), exact for SE(3)."""
     t = np.asarray(t, dtype=np.float64)
     r_t = np.swapaxes(t[..., :3, :3], -1, -2)
-    return make_transform(r_t, -np.einsum("...ij,...j->...i", r_t, t[..., :3, 3]))
+    return make_transform(r_t, -matmul(r_t, t[..., :3, 3, None])[..., 0])
 
 
 def transform_points(dst_T_src: NDArrayFloat, points: NDArrayFloat) -> NDArrayF64:
@@ -141,7 +164,8 @@ def transform_points(dst_T_src: NDArrayFloat, points: NDArrayFloat) -> NDArrayF6
     """
     t = np.asarray(dst_T_src, dtype=np.float64)
     p = np.asarray(points)[:, :3].astype(np.float64, copy=False)
-    return p @ t[:3, :3].T + t[:3, 3]
+    r = t[:3, :3]
+    return ((p[:, 0, None] * r[:, 0] + p[:, 1, None] * r[:, 1]) + p[:, 2, None] * r[:, 2]) + t[:3, 3]
 
 
 def slerp(q0: NDArrayFloat, q1: NDArrayFloat, amount: NDArrayFloat) -> NDArrayF64:
@@ -166,12 +190,12 @@ def slerp(q0: NDArrayFloat, q1: NDArrayFloat, amount: NDArrayFloat) -> NDArrayF6
     dot = np.sum(q0 * q1, axis=-1, keepdims=True)
     q1 = np.where(dot < 0, -q1, q1)
     dot = np.clip(np.abs(dot), -1.0, 1.0)
-    theta = np.arccos(dot)
-    sin_t = np.sin(theta)
+    theta = arccos(dot)
+    sin_t = sin(theta)
     small = sin_t < 1e-9
     safe = np.where(small, 1.0, sin_t)
-    w0 = np.where(small, 1.0 - a, np.sin((1.0 - a) * theta) / safe)
-    w1 = np.where(small, a, np.sin(a * theta) / safe)
+    w0 = np.where(small, 1.0 - a, sin((1.0 - a) * theta) / safe)
+    w1 = np.where(small, a, sin(a * theta) / safe)
     q = w0 * q0 + w1 * q1
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 

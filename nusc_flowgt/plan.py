@@ -21,7 +21,7 @@ import numpy as np
 from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayInt
 from nusc_flowgt.constants import CATEGORY_TO_DETECTION, LIDAR_CHANNEL
 from nusc_flowgt.errors import FlowGTError
-from nusc_flowgt.geometry import inv_transform, transform_from_pose
+from nusc_flowgt.geometry import inv_transform, matmul, transform_from_pose
 from nusc_flowgt.gt import Track
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -153,7 +153,7 @@ class ScenePlan:
 
         ``W_T_sweep[k] = inv(global_T_ego(t) @ ego_T_lidar) @ global_T_ego(t-k) @ ego_T_lidar``.
         """
-        return inv_transform(self.global_T_W(sample))[None] @ self.global_T_lidar[sample.window]
+        return matmul(inv_transform(self.global_T_W(sample))[None], self.global_T_lidar[sample.window])
 
     def sweep_times_of(self, sample: SamplePlan) -> NDArrayInt:
         """``(S,)`` int64 timestamps of the window's sweeps (index k = k steps back)."""
@@ -372,7 +372,7 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
         sweep_filenames=[sd["filename"] for sd in chain],
         sweep_times=times,
         sweep_is_key_frame=np.array([bool(sd["is_key_frame"]) for sd in chain], dtype=bool),
-        global_T_lidar=global_T_ego @ ego_T_lidar,
+        global_T_lidar=matmul(global_T_ego, ego_T_lidar),
         instance_tokens=list(inst_index), instance_class=inst_class, tracks=tracks, samples=samples,
     )
 

@@ -58,3 +58,14 @@ def tree_digest(root: Path) -> dict[str, str]:
     """sha256 of every file under ``root``, by relative path."""
     return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def other_cpu_env(tmp: Path) -> dict[str, str]:
+    """The environment of a process that runs other SIMD / BLAS code than this one, as on another CPU:
+    OpenBLAS forced to its oldest x86-64 kernels, numpy's dispatched SIMD loops (AVX, AVX2, FMA3, ...)
+    switched off, numba compiling for a generic x86-64 (into its own cache under ``tmp``)."""
+    from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    return {**os.environ, "OPENBLAS_CORETYPE": "Prescott", "NUMBA_CPU_NAME": "generic",
+            "NUMBA_CACHE_DIR": str(tmp / "numba-generic"),
+            "NPY_DISABLE_CPU_FEATURES": " ".join(f for f in __cpu_dispatch__ if __cpu_features__.get(f))}

@@ -16,7 +16,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from _build_support import SPLITS, VERSION, cached_build, materialize, mirror_dataroot, tree_digest
+from _build_support import (SPLITS, VERSION, cached_build, materialize, mirror_dataroot, other_cpu_env,
+                            tree_digest)
 
 from nusc_flowgt.build import BuildConfig, BuildProgress, build_infos
 from nusc_flowgt.errors import FlowGTError
@@ -304,6 +305,20 @@ def test_resume_rebuilds_a_scene_whose_inputs_changed(tmp_path: Path, ref: Path,
 def test_workers_1_and_2_give_identical_builds(tmp_path: Path, ref: Path, synthetic_mini: Path) -> None:
     out = tmp_path / "out"
     build_infos(synthetic_mini, VERSION, out, splits=list(SPLITS), workers=2)
+    assert tree_digest(out) == tree_digest(ref)
+
+
+def test_other_cpu_code_paths_give_identical_builds(tmp_path: Path, ref: Path, synthetic_mini: Path) -> None:
+    """The bytes of a build do not depend on which SIMD / BLAS code the machine runs: a build with OpenBLAS
+    forced to its oldest x86-64 kernels, numpy's dispatched SIMD loops switched off and numba compiling for
+    a generic x86-64 equals the reference build (before geometry.matmul replaced `@`, OpenBLAS's kernels
+    alone changed boxes, motions, flows and the infos' transforms in the last bits)."""
+    out = tmp_path / "out"
+    code = ("import sys; from nusc_flowgt.build import build_infos; "
+            f"build_infos(sys.argv[1], {VERSION!r}, sys.argv[2], splits={list(SPLITS)!r})")
+    run = subprocess.run([sys.executable, "-c", code, str(synthetic_mini), str(out)], env=other_cpu_env(tmp_path),
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
     assert tree_digest(out) == tree_digest(ref)
 
 

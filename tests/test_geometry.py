@@ -11,6 +11,7 @@ from nusc_flowgt.geometry import (
     box_corners_bev,
     inv_transform,
     make_transform,
+    matmul,
     quat_from_yaw,
     quat_to_rotmat,
     rotmat_to_quat,
@@ -126,3 +127,40 @@ def test_box_corners_bev_match_devkit_box_corners() -> None:
         x, y = g[:, 0], g[:, 1]
         area = 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)
         assert area == pytest.approx(b[3] * b[4], rel=1e-9)
+
+
+# ------------------------------------------------------------------ the same bits on every CPU
+
+def test_matmul_sums_in_a_fixed_order_and_equals_the_matrix_product() -> None:
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(5, 2, 4, 4)), rng.normal(size=(2, 4, 3))
+    out = matmul(a, b)
+    assert out.shape == (5, 2, 4, 3)
+    np.testing.assert_allclose(out, a @ b, rtol=0, atol=1e-14)
+    # entry (i, j) is ((a_i0 b_0j + a_i1 b_1j) + a_i2 b_2j) + a_i3 b_3j, rounded step by step
+    i, j = 2, 1
+    x, y = a[3, 1, i], b[1, :, j]
+    want = ((x[0] * y[0] + x[1] * y[1]) + x[2] * y[2]) + x[3] * y[3]
+    assert out[3, 1, i, j] == want
+    with pytest.raises(ValueError, match="matmul of shapes"):
+        matmul(a, b.swapaxes(-1, -2))
+
+
+def test_libm_functions_equal_the_c_library_bit_for_bit() -> None:
+    import math
+
+    from nusc_flowgt import _libm
+
+    rng = np.random.default_rng(4)
+    x = np.concatenate([rng.uniform(-1, 1, 5000), [-1.0, -0.0, 0.0, 1.0, 1e-300, 0.9999999999999999]])
+    t = rng.uniform(-40, 40, (50, 100))
+    y = rng.normal(size=t.shape)
+    assert _libm.arccos(x).tobytes() == np.array([math.acos(v) for v in x]).tobytes()
+    assert _libm.sin(t).shape == t.shape
+    assert _libm.sin(t).tobytes() == np.array([math.sin(v) for v in t.ravel()]).reshape(t.shape).tobytes()
+    assert _libm.arctan2(y, t).tobytes() == np.array(
+        [math.atan2(u, v) for u, v in zip(y.ravel(), t.ravel())]).reshape(t.shape).tobytes()
+    assert _libm.arctan2(y[:, ::3], 0.5).shape == (50, 34)           # broadcast, strided input
+    assert np.isnan(_libm.arccos(np.array([1.5])))[0]
+    np.testing.assert_allclose(yaw_from_rotmat(quat_to_rotmat(quat_from_yaw(t.ravel()))),
+                               np.arctan2(np.sin(t.ravel()), np.cos(t.ravel())), rtol=0, atol=1e-12)

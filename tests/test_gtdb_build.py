@@ -1,11 +1,13 @@
 """build_gtdb / `flowgt build-gtdb` on a real build of the synthetic dataset, and sampling from it."""
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _build_support import SPLITS, cached_build, tree_digest
+from _build_support import SPLITS, cached_build, other_cpu_env, tree_digest
 
 import nusc_flowgt.gtdb.build as gtdb_build
 from cli import cmd_gtdb
@@ -105,6 +107,19 @@ def test_workers_and_resume_give_identical_bytes(gtdb_out: Path, build: Path, tm
     assert seen[0] == 8                                      # the two finished parts were kept
     assert tree_digest(three / "gtdb") == ref
     assert not (three / gtdb_build.TMP_DIR).exists()
+
+
+def test_other_cpu_code_paths_give_identical_bytes(gtdb_out: Path, build: Path, tmp_path: Path) -> None:
+    """The database's bytes do not depend on the SIMD / BLAS code the machine runs (as the build's,
+    tests/test_build_robustness.py): entries are moved into the box frame by geometry.matmul, not `@`."""
+    other = tmp_path / "other"
+    _link_build(build, other)
+    code = ("import sys; from nusc_flowgt.gtdb import build_gtdb; "
+            f"build_gtdb(sys.argv[1], split={SPLIT!r}, min_points=5)")
+    run = subprocess.run([sys.executable, "-c", code, str(other)], env=other_cpu_env(tmp_path),
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert tree_digest(other / "gtdb") == tree_digest(gtdb_out / "gtdb")
 
 
 def test_user_errors(gtdb_out: Path, tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ import numpy as np
 
 from nusc_flowgt._types import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayInt, NDArrayU8
 from nusc_flowgt.constants import DETECTION_CLASSES
-from nusc_flowgt.geometry import inv_transform
+from nusc_flowgt.geometry import inv_transform, matmul
 from nusc_flowgt.gt import center_displacement
 from nusc_flowgt.gtdb.boxes import box_to_transform, wrap_angle
 from nusc_flowgt.sample import Sample
@@ -157,18 +157,18 @@ def extract_entries(sample: Sample, min_points: int = 5) -> EntryBatch:
     flow = np.empty_like(f_w)
     for e in range(ids.size):  # one block of contiguous points per entry
         a, b = bounds[e], bounds[e + 1]
-        xyz[a:b] = p_w[a:b] @ rot_bw[e].T + box_T_W[e, :3, 3]
-        flow[a:b] = f_w[a:b] @ rot_bw[e].T
+        xyz[a:b] = matmul(p_w[a:b], rot_bw[e].T) + box_T_W[e, :3, 3]
+        flow[a:b] = matmul(f_w[a:b], rot_bw[e].T)
 
     motion_w = np.asarray(sample.motions, dtype=np.float64)[ids]          # (E, K, 4, 4)
-    motion = box_T_W[:, None] @ motion_w @ W_T_box[:, None]
+    motion = matmul(matmul(box_T_W[:, None], motion_w), W_T_box[:, None])
     bs = np.asarray(sample.boxes_sweep, dtype=np.float64)[ids]           # (E, K, 7)
     d = bs[..., :3] - boxes[:, None, :3]
-    rel_xyz = np.einsum("eij,ekj->eki", rot_bw, d)
+    rel_xyz = matmul(d, np.swapaxes(rot_bw, 1, 2))
     rel_yaw = wrap_angle(bs[..., 6] - boxes[:, None, 6])
     box_rel = np.concatenate([rel_xyz, rel_yaw[..., None]], axis=-1)
     box_rel[~np.isfinite(box_rel).all(axis=-1)] = np.nan
-    vel = np.einsum("eij,ej->ei", rot_bw, np.asarray(sample.velocity, np.float64)[ids])
+    vel = matmul(rot_bw, np.asarray(sample.velocity, np.float64)[ids, :, None])[..., 0]
 
     def strs(values: list[str]) -> np.ndarray:
         return np.array([values[i] for i in ids], dtype=np.str_)
