@@ -8,9 +8,10 @@ Compares, per core and in one run:
   the reference LiDAR frame, ``points_in_box`` per box, flow ``R p - p`` per box, the dynamic flag from
   the box centers, and one ``.npz`` per sample (target: build >= 15x faster);
 * build-infos against the **I/O floor**: read the same sweep files the way the build reads them
-  (``read_pcd_bin``, the next sample's window prefetched while the current one is read) and write the
-  same number of bytes (the shards' bytes) with the same fsyncs (target: within 2x). Without the
-  prefetch the floor would be about a third slower (measured), and the ratio would flatter the build;
+  (``read_pcd_bin`` into one reused buffer, the next sample's window prefetched while the current one
+  is read) and write the same number of bytes (the shards' bytes) with the same fsyncs (target: within
+  2x). Without the prefetch the floor would be about a third slower (measured), and the ratio would
+  flatter the build;
 * shard bytes against the input ``.pcd.bin`` bytes used (target: <= 0.75x, labels included).
 
 Before each timed run the input files are dropped from the page cache (``posix_fadvise DONTNEED``
@@ -100,13 +101,16 @@ def io_floor(dataroot: Path, build_out: Path, out_dir: Path, prefetched: bool = 
         for shard, paths in zip(t["shard"], t["sweep_paths"]):
             by_shard.setdefault(shard, []).append(paths)
     out_dir.mkdir(parents=True, exist_ok=True)
+    largest = max((dataroot / rel).stat().st_size for samples in by_shard.values() for paths in samples
+                  for rel in paths)
+    buf = np.empty(largest // 4 + 5, dtype=np.float32)  # one buffer for every file, as the build reads them
     t0, c0 = time.perf_counter(), cpu_seconds()
     for shard, samples in by_shard.items():
         for i, paths in enumerate(samples):
             if prefetched and i + 1 < len(samples):
                 prefetch([dataroot / rel for rel in samples[i + 1]])
             for rel in paths:
-                read_pcd_bin(dataroot / rel)
+                read_pcd_bin(dataroot / rel, buf)
         tmp = out_dir / (Path(shard).name + ".tmp")
         with open(tmp, "wb") as f:
             f.write(payload[shard])

@@ -249,6 +249,13 @@ class WorkBuffers:
 
     def __init__(self) -> None:
         self._entries = np.empty(0, dtype=np.int32)
+        self._raw = np.empty(0, dtype=np.float32)
+
+    def raw(self, rows: int) -> npt.NDArray[np.float32]:
+        """``(>= 5 rows,)`` float32 to read one sweep file into (:func:`~nusc_flowgt.io.read_pcd_bin`)."""
+        if self._raw.shape[0] < 5 * rows:
+            self._raw = np.empty(5 * rows, dtype=np.float32)
+        return self._raw
 
     def entries(self, rows: int) -> npt.NDArray[np.int32]:
         """``(>= rows,)`` int32 for the cell entries of one sweep (:func:`~nusc_flowgt.gt._kernels.sweep_to_W`;
@@ -294,14 +301,16 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
         out = {spec["name"]: np.empty(array_shape(spec, {"N": total, "K": plan.nsweeps}), spec["dtype"])
                for spec in shard_arrays("point")}
     xyz, intensity, sweep_index = out["xyz"], out["intensity"], out["sweep_index"]
-    entries = (work if work is not None else WorkBuffers()).entries(max(rows, default=0))
+    work = work if work is not None else WorkBuffers()
+    entries = work.entries(max(rows, default=0))
+    raw_buf = work.raw(max(rows, default=0) + 1)      # a row more: a file that grew reads as too long
     labels = (out["instance"], out["segment"], out["flow"], out["flow_valid"])
     box_points = labeler.new_counts()
     counts = []
     start = 0
     for k, (path, n_rows) in enumerate(zip(paths, rows)):
         # Each sweep is moved to W right after it is read (while its rows are in the CPU cache), then labelled.
-        raw = read_pcd_bin(path)
+        raw = read_pcd_bin(path, raw_buf)
         if raw.shape[0] != n_rows:
             raise FlowGTError(f"{path} changed size while the build was reading it; rerun with --resume")
         kept = sweep_to_W(raw, rot32[k], trans32[k], bool(identity[k]), *labeler.sweep_cells(k), xyz[start:],

@@ -8,7 +8,8 @@ import pytest
 import zarr
 import zarr.storage
 
-from nusc_flowgt.io import ShardCodec, ShardFile, ShardWriter, read_shard_index, time_lag_seconds
+from nusc_flowgt.errors import FlowGTError
+from nusc_flowgt.io import ShardCodec, ShardFile, ShardWriter, read_pcd_bin, read_shard_index, time_lag_seconds
 from nusc_flowgt.schema import array_shape, shard_arrays, file_digest
 
 K = 3
@@ -242,3 +243,20 @@ def test_shard_file_reports_a_corrupted_chunk(tmp_path: Path) -> None:
     with pytest.raises(FlowGTError, match=r"xyz/c/1/0 fails its CRC-32 check.*flowgt validate"):
         f.rows("xyz", 0, 200)
     f.close()
+
+
+def test_read_pcd_bin_into_a_reused_buffer(tmp_path: Path) -> None:
+    rows = np.random.default_rng(0).normal(size=(37, 5)).astype(np.float32)
+    path = tmp_path / "a.pcd.bin"
+    rows.tofile(path)
+    np.testing.assert_array_equal(read_pcd_bin(path), rows)
+    buf = np.full(5 * 40, np.nan, dtype=np.float32)
+    got = read_pcd_bin(path, buf)
+    assert got.shape == (37, 5) and np.shares_memory(got, buf)
+    np.testing.assert_array_equal(got, rows)
+    assert read_pcd_bin(path, buf[:5 * 36]).shape == (36, 5)      # at most what the buffer holds
+    rows[:3].tofile(path)                                          # a shorter file: its rows only
+    np.testing.assert_array_equal(read_pcd_bin(path, buf), rows[:3])
+    path.write_bytes(rows[:3].tobytes() + b"\0" * 8)               # not whole points
+    with pytest.raises(FlowGTError, match="not a whole number"):
+        read_pcd_bin(path, buf)

@@ -219,7 +219,7 @@ def test_a_sweep_file_that_grows_during_the_build_is_reported(tmp_path: Path, sy
     read = build_mod.read_pcd_bin
     victim: list[Path] = []
 
-    def growing(path: str | Path) -> np.ndarray:
+    def growing(path: str | Path, out: np.ndarray | None = None) -> np.ndarray:
         raw = read(path)
         if not victim and Path(path).parent.parent.name == "sweeps":
             victim.append(Path(path))
