@@ -382,6 +382,7 @@ class _ChunkStream:
         self.fill = 0
         self.n_chunks = 0
         self.suffix = "/0" * len(trailing)
+        self._fill_encoded: bytes | None = None   # the encoding of an all-fill chunk (compressed arrays)
 
     def _to_front(self) -> None:
         """Move the pending rows to the front of the staging buffer."""
@@ -437,14 +438,18 @@ class _ChunkStream:
 
     def _write(self, block: np.ndarray) -> None:
         # Skip a chunk that is all fill value (the fill is 0 / False: compare the bytes, so -0.0 is kept).
-        # Compressed, such a chunk is tiny (lz4 packs zeros about 255:1), so only tiny ones are scanned;
-        # uncompressed, only one whose first bytes are all 0.
+        # Compressed: the encoding is a function of the bytes and lossless, so a chunk is all fill exactly
+        # when its encoding equals that of an all-fill chunk (no scan of the chunk). Uncompressed: only a
+        # chunk whose first bytes are all 0 is scanned.
         data = self.encoder.encode(block)
         if self.encoder.clevel == 0:
-            maybe_fill = not block.reshape(-1).view(np.uint8)[:_FILL_PROBE_BYTES].any()
+            is_fill = not block.reshape(-1).view(np.uint8)[:_FILL_PROBE_BYTES].any() \
+                and not block.view(np.uint8).any()
         else:
-            maybe_fill = len(data) * 64 <= block.nbytes
-        if not maybe_fill or block.view(np.uint8).any():
+            if self._fill_encoded is None:
+                self._fill_encoded = bytes(self.encoder.encode(np.zeros_like(block)))
+            is_fill = len(data) == len(self._fill_encoded) and bytes(data) == self._fill_encoded
+        if not is_fill:
             self.out.put(f"{self.name}/c/{self.n_chunks}{self.suffix}", data)
         self.n_chunks += 1
 

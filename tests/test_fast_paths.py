@@ -481,6 +481,38 @@ def test_an_all_zero_uncompressed_chunk_is_not_written_and_a_late_nonzero_byte_i
         reader.close()
 
 
+def test_a_compressed_chunk_is_skipped_exactly_when_it_is_all_fill(tmp_path: Path) -> None:
+    # Compressed chunks are compared by their encoding with that of an all-fill chunk: a chunk that
+    # compresses as well (all ones, all -0.0, zeros but for one byte) is still written.
+    k, chunk = 2, 1024
+    w = ShardWriter(tmp_path / "z.zarr.zip", k, ShardCodec(point_chunk=chunk, instance_chunk=4), {"scene_name": "s",
+                                                                                                   "nsweeps": k})
+    n = 4 * chunk
+    pts = {"xyz": np.ones((n, 3), np.float32), "intensity": np.zeros(n, np.float32),
+           "sweep_index": np.ones(n, np.uint8), "instance": np.zeros(n, np.int16),
+           "segment": np.zeros(n, np.uint8), "flow_valid": np.zeros(n, bool), "flow": np.zeros((n, 3), np.float32)}
+    pts["flow"][chunk:2 * chunk] = -0.0                             # chunk 1: -0.0 is not the fill value 0
+    pts["flow"][3 * chunk - 1, 2] = 1e-30                           # chunk 2: one late value
+    pts["segment"][2 * chunk + 5] = 1
+    pts["flow_valid"][3 * chunk:] = True                            # chunk 3: all True, not the fill False
+    inst = {s["name"]: np.zeros(array_shape(s, {"I": 0, "K": k}), s["dtype"]) for s in shard_arrays("instance")}
+    w.add_sample("t", pts, inst, np.array([n]), time_lag_seconds(10, np.array([10])), 0)
+    w.finish()
+    with zipfile.ZipFile(tmp_path / "z.zarr.zip") as zf:
+        names = set(zf.namelist())
+
+    def written(name: str, trailing: str) -> set[int]:
+        return {c for c in range(4) if f"{name}/c/{c}{trailing}" in names}
+
+    assert written("flow", "/0") == {1, 2}
+    assert written("segment", "") == {2}
+    assert written("flow_valid", "") == {3}
+    assert written("intensity", "") == set() and written("sweep_index", "") == {0, 1, 2, 3}
+    g = zarr.open_group(zarr.storage.ZipStore(tmp_path / "z.zarr.zip", mode="r"), mode="r")
+    for name in pts:
+        assert g[name][...].tobytes() == pts[name].tobytes(), name
+
+
 def test_unknown_shuffle_policy_is_refused() -> None:
     with pytest.raises(FlowGTError, match="shuffle policy"):
         ShardCodec(shuffle_policy="random")
