@@ -153,8 +153,13 @@ def transform_from_pose(translation: NDArrayFloat, rotation_wxyz: NDArrayFloat) 
 def inv_transform(t: NDArrayFloat) -> NDArrayF64:
     """Inverse of rigid ``(..., 4, 4)`` transforms (``src_T_dst`` from ``dst_T_src``), exact for SE(3)."""
     t = np.asarray(t, dtype=np.float64)
-    r_t = np.swapaxes(t[..., :3, :3], -1, -2)
-    return make_transform(r_t, -matmul(r_t, t[..., :3, 3, None])[..., 0])
+    out = np.zeros(t.shape, dtype=np.float64)
+    out[..., :3, :3] = np.swapaxes(t[..., :3, :3], -1, -2)
+    # -R^T c, summed in matmul's order: ((R[0, i] c0 + R[1, i] c1) + R[2, i] c2)
+    c = t[..., :3, 3, None]
+    out[..., :3, 3] = -((t[..., 0, :3] * c[..., 0, :] + t[..., 1, :3] * c[..., 1, :]) + t[..., 2, :3] * c[..., 2, :])
+    out[..., 3, 3] = 1.0
+    return out
 
 
 def transform_points(dst_T_src: NDArrayFloat, points: NDArrayFloat) -> NDArrayF64:

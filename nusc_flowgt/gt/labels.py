@@ -590,10 +590,10 @@ def plan_sample_gt(sweep_times_us: NDArrayInt, global_T_W: NDArrayFloat,
         boxes_sweep[:, :s, 3:6] = size
         boxes_sweep[:, :s, 6] = yaw_from_rotmat(W_T_O[:, :s, :3, :3])
         half[:, :s] = size[..., [1, 0, 2]] / 2          # (l, w, h) / 2 along box x, y, z
-    has_box = source != BoxSource.NONE
+    has_box = source != np.uint8(BoxSource.NONE)     # numpy scalars: an IntEnum takes numpy's slow path
 
     # Motions and their validity.
-    trusted = (source == BoxSource.EXACT) | (source == BoxSource.INTERPOLATED)
+    trusted = (source == np.uint8(BoxSource.EXACT)) | (source == np.uint8(BoxSource.INTERPOLATED))
     motion_valid = ann[:, None] & has_box
     if not config.extrapolated_valid:
         motion_valid &= trusted & trusted[:, :1]
@@ -608,7 +608,7 @@ def plan_sample_gt(sweep_times_us: NDArrayInt, global_T_W: NDArrayFloat,
     grid, box_id = _box_grid(W_T_O[..., :3, 3], W_T_O[..., :3, :3], half, has_box, config.box_margin,
                              np.arange(m * k_all, dtype=np.int32).reshape(m, k_all))
     instance_of = np.repeat(np.arange(m, dtype=np.int32), k_all)
-    segment_of = np.repeat(np.where(dynamic, Segment.DYNAMIC_FG, Segment.STATIC_FG).astype(np.uint8), k_all)
+    segment_of = np.repeat(np.where(dynamic, np.uint8(Segment.DYNAMIC_FG), np.uint8(Segment.STATIC_FG)), k_all)
     table, flat_valid = _flow_table(motions, motion_valid, W_T_O[..., :3, 3])
     return LabelPlan(sweeps=s, motions=motions, motion_valid=motion_valid, boxes_sweep=boxes_sweep,
                      box_source=source, dynamic=dynamic, displacement=displacement, grid=grid, box_id=box_id,
