@@ -87,10 +87,16 @@ def cpu_seconds() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
-def io_floor(dataroot: Path, build_out: Path, out_dir: Path, prefetched: bool = True) -> tuple[float, float]:
+def system_seconds() -> float:
+    """System (kernel) CPU seconds of this process and its finished children: reads, writes, page cache."""
+    t = os.times()
+    return t.system + t.children_system
+
+
+def io_floor(dataroot: Path, build_out: Path, out_dir: Path, prefetched: bool = True) -> tuple[float, float, float]:
     """Read every sweep file of every window as the build does (the same reader, the next window
     prefetched while this one is read; ``prefetched=False``: without the prefetch, as stops before 12
-    measured it) and write the shards' bytes, one shard at a time."""
+    measured it) and write the shards' bytes, one shard at a time. Returns wall, CPU and system seconds."""
     import pyarrow.parquet as pq
 
     manifest = json.loads((build_out / "manifest.json").read_text())
@@ -104,7 +110,7 @@ def io_floor(dataroot: Path, build_out: Path, out_dir: Path, prefetched: bool = 
     largest = max((dataroot / rel).stat().st_size for samples in by_shard.values() for paths in samples
                   for rel in paths)
     buf = np.empty(largest // 4 + 5, dtype=np.float32)  # one buffer for every file, as the build reads them
-    t0, c0 = time.perf_counter(), cpu_seconds()
+    t0, c0, s0 = time.perf_counter(), cpu_seconds(), system_seconds()
     for shard, samples in by_shard.items():
         for i, paths in enumerate(samples):
             if prefetched and i + 1 < len(samples):
@@ -117,7 +123,7 @@ def io_floor(dataroot: Path, build_out: Path, out_dir: Path, prefetched: bool = 
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, out_dir / Path(shard).name)
-    return time.perf_counter() - t0, cpu_seconds() - c0
+    return time.perf_counter() - t0, cpu_seconds() - c0, system_seconds() - s0
 
 
 # ---------------------------------------------------------------- main
@@ -149,6 +155,7 @@ class BuildRun(NamedTuple):
 
     wall: float          # seconds after the table load
     cpu: float           # CPU seconds after the table load
+    sys: float           # of which system (kernel) seconds
     tables: float        # table-load seconds
     manifest: dict[str, Any]
     first_sample: float  # seconds from the table load to the first finished sample (worker start-up)
@@ -163,14 +170,16 @@ def timed_build(dataroot: Path, out: Path, workers: int) -> BuildRun:
         if ev.stage == "tables" and ev.done == 1:
             marks["tables_done"] = time.perf_counter()
             marks["tables_cpu"] = cpu_seconds()
+            marks["tables_sys"] = system_seconds()
         if ev.stage == "build" and ev.done == 1 and "first_sample" not in marks:
             marks["first_sample"] = time.perf_counter()
 
     drop_cache(input_files(dataroot))
     t0 = time.perf_counter()
     manifest = build_infos(dataroot, VERSION, out, BuildConfig(), workers=workers, progress=progress)
-    t1, c1 = time.perf_counter(), cpu_seconds()
-    return BuildRun(wall=t1 - marks["tables_done"], cpu=c1 - marks["tables_cpu"], tables=marks["tables_done"] - t0,
+    t1, c1, s1 = time.perf_counter(), cpu_seconds(), system_seconds()
+    return BuildRun(wall=t1 - marks["tables_done"], cpu=c1 - marks["tables_cpu"], sys=s1 - marks["tables_sys"],
+                    tables=marks["tables_done"] - t0,
                     manifest=manifest, first_sample=marks.get("first_sample", t1) - marks["tables_done"])
 
 
@@ -281,6 +290,11 @@ def main() -> None:
     print(f"reference (devkit)    {per_ref * 1e3:9.1f} {c_ref / nr * 1e3:9.1f}   ({nr} samples, "
           f"{ref_points / nr:,.0f} points/sample)")
     print(f"I/O floor             {per_floor * 1e3:9.1f} {c_floor / n * 1e3:9.1f}")
+    s_build = float(np.median([r.sys for r in runs]))
+    s_floor = float(np.median([r[2] for r in floor_runs]))
+    print(f"  CPU in the kernel   build {s_build / n * 1e3:.1f}, floor {s_floor / n * 1e3:.1f} ms/sample (system time: "
+          f"reads, writes, page cache); in user code build {(c_build - s_build) / n * 1e3:.1f}, floor "
+          f"{(c_floor - s_floor) / n * 1e3:.1f}")
     print(f"  of which GT math    {'':9s} {c_gt / n * 1e3:9.1f}   (nusc_flowgt.gt.compute_sample_gt)")
     print(f"build-infos, 2 workers: {t_build2 / n * 1e3:.1f} ms/sample wall (speed-up {t_build / t_build2:.2f}x; "
           f"{os.cpu_count()} cores, shared; {len(nusc.scene)} scenes, one per worker, so the worker start-up below "
