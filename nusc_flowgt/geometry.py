@@ -153,11 +153,9 @@ def transform_from_pose(translation: NDArrayFloat, rotation_wxyz: NDArrayFloat) 
 def inv_transform(t: NDArrayFloat) -> NDArrayF64:
     """Inverse of rigid ``(..., 4, 4)`` transforms (``src_T_dst`` from ``dst_T_src``), exact for SE(3)."""
     t = np.asarray(t, dtype=np.float64)
-    out = np.zeros(t.shape, dtype=np.float64)
+    out = np.zeros(t.shape, dtype=np.float64)   # not make_transform: its broadcasting costs more than the math
     out[..., :3, :3] = np.swapaxes(t[..., :3, :3], -1, -2)
-    # -R^T c, summed in matmul's order: ((R[0, i] c0 + R[1, i] c1) + R[2, i] c2)
-    c = t[..., :3, 3, None]
-    out[..., :3, 3] = -((t[..., 0, :3] * c[..., 0, :] + t[..., 1, :3] * c[..., 1, :]) + t[..., 2, :3] * c[..., 2, :])
+    out[..., :3, 3] = -matmul(out[..., :3, :3], t[..., :3, 3, None])[..., 0]
     out[..., 3, 3] = 1.0
     return out
 
@@ -169,8 +167,7 @@ def transform_points(dst_T_src: NDArrayFloat, points: NDArrayFloat) -> NDArrayF6
     """
     t = np.asarray(dst_T_src, dtype=np.float64)
     p = np.asarray(points)[:, :3].astype(np.float64, copy=False)
-    r = t[:3, :3]
-    return ((p[:, 0, None] * r[:, 0] + p[:, 1, None] * r[:, 1]) + p[:, 2, None] * r[:, 2]) + t[:3, 3]
+    return matmul(p, t[:3, :3].T) + t[:3, 3]
 
 
 def slerp(q0: NDArrayFloat, q1: NDArrayFloat, amount: NDArrayFloat) -> NDArrayF64:

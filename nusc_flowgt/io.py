@@ -51,8 +51,9 @@ def read_pcd_bin(path: Path | str, out: NDArrayF32 | None = None) -> NDArrayF32:
                 break
             got += n
     if got % PCD_BIN_POINT_BYTES:
-        raise FlowGTError(f"{path}: {got} bytes read, not a whole number of {PCD_BIN_POINT_BYTES}-byte points")
-    return out.reshape(-1)[:got // 4].reshape(-1, PCD_BIN_FIELDS)
+        raise FlowGTError(f"{path}: {got} bytes read, not a whole number of {PCD_BIN_POINT_BYTES}-byte points "
+                          "(truncated, or changed while it was read); restore the file and rerun")
+    return out.reshape(-1)[:got // out.itemsize].reshape(-1, PCD_BIN_FIELDS)
 
 
 def advise_files(paths: Sequence[str | os.PathLike[str]], advice: int, datasync: bool = False) -> None:
@@ -448,7 +449,7 @@ class _ChunkStream:
         else:
             if self._fill_encoded is None:
                 self._fill_encoded = bytes(self.encoder.encode(np.zeros_like(block)))
-            is_fill = len(data) == len(self._fill_encoded) and bytes(data) == self._fill_encoded
+            is_fill = data == self._fill_encoded
         if not is_fill:
             self.out.put(f"{self.name}/c/{self.n_chunks}{self.suffix}", data)
         self.n_chunks += 1
