@@ -9,8 +9,10 @@ Compares, per core and in one run:
   the box centers, and one ``.npz`` per sample (target: build >= 15x faster);
 * build-infos against the **I/O floor**: read the same sweep files the way the build reads them
   (``read_pcd_bin`` into one reused buffer, the next sample's window prefetched while the current one
-  is read) and write the same number of bytes (the shards' bytes) with the same fsyncs (target: within
-  2x). Without the prefetch the floor would be about a third slower (measured), and the ratio would
+  is read) and write the same bytes (the shards') the way the build writes them: each sample's share
+  after its reads, made durable behind the writes as the build does (``BackgroundSync``), one fsync and
+  rename per shard (target: within 2x). Without the prefetch, or with each shard written whole and
+  then fsynced, the floor would be slower (measured; the second is printed too), and the ratio would
   flatter the build;
 * shard bytes against the input ``.pcd.bin`` bytes used (target: <= 0.75x, labels included).
 
@@ -51,7 +53,7 @@ sys.path.insert(0, str(ROOT))
 
 from _devkit_reference import devkit_labels  # noqa: E402  (bench/ is on sys.path when run as a script)
 from nusc_flowgt.build import BuildConfig, BuildProgress, build_infos  # noqa: E402
-from nusc_flowgt.io import advise_files, prefetch, read_pcd_bin  # noqa: E402
+from nusc_flowgt.io import SYNC_BYTES, BackgroundSync, advise_files, prefetch, read_pcd_bin  # noqa: E402
 
 TRAINVAL_SAMPLES = 34_149
 VERSION = "v1.0-mini"
@@ -93,10 +95,17 @@ def system_seconds() -> float:
     return t.system + t.children_system
 
 
-def io_floor(dataroot: Path, build_out: Path, out_dir: Path, prefetched: bool = True) -> tuple[float, float, float]:
-    """Read every sweep file of every window as the build does (the same reader, the next window
-    prefetched while this one is read; ``prefetched=False``: without the prefetch, as stops before 12
-    measured it) and write the shards' bytes, one shard at a time. Returns wall, CPU and system seconds."""
+def io_floor(dataroot: Path, build_out: Path, out_dir: Path, interleaved: bool = True) -> tuple[float, float, float]:
+    """Read every sweep file of every window as the build does (the same reader into one reused buffer,
+    the next window prefetched while this one is read) and write the shards' bytes, one shard at a time.
+    Returns wall, CPU and system seconds.
+
+    ``interleaved`` (the floor the target is measured against): the build's write pattern without its
+    computing. After each sample's reads, that sample's share of the shard's bytes is written, made
+    durable behind the writes by the same :class:`~nusc_flowgt.io.BackgroundSync` every
+    :data:`~nusc_flowgt.io.SYNC_BYTES`, and the shard is fsynced and renamed at its end. Without:
+    each shard is written whole after its samples' reads, then fsynced (the floor of stops 12-14,
+    which waited for the whole shard's sync and so flattered the build)."""
     import pyarrow.parquet as pq
 
     manifest = json.loads((build_out / "manifest.json").read_text())
@@ -112,15 +121,28 @@ def io_floor(dataroot: Path, build_out: Path, out_dir: Path, prefetched: bool = 
     buf = np.empty(largest // 4 + 5, dtype=np.float32)  # one buffer for every file, as the build reads them
     t0, c0, s0 = time.perf_counter(), cpu_seconds(), system_seconds()
     for shard, samples in by_shard.items():
-        for i, paths in enumerate(samples):
-            if prefetched and i + 1 < len(samples):
-                prefetch([dataroot / rel for rel in samples[i + 1]])
-            for rel in paths:
-                read_pcd_bin(dataroot / rel, buf)
+        data = memoryview(payload[shard])
+        share = -(-len(data) // len(samples))   # bytes written after each sample's reads (interleaved)
         tmp = out_dir / (Path(shard).name + ".tmp")
         with open(tmp, "wb") as f:
-            f.write(payload[shard])
+            sync = BackgroundSync(f.fileno()) if interleaved else None
+            written = handed = 0
+            for i, paths in enumerate(samples):
+                if i + 1 < len(samples):
+                    prefetch([dataroot / rel for rel in samples[i + 1]])
+                for rel in paths:
+                    read_pcd_bin(dataroot / rel, buf)
+                if sync is not None:
+                    written += f.write(data[i * share:(i + 1) * share])
+                    if written - handed >= SYNC_BYTES:
+                        f.flush()
+                        sync.advance(written)
+                        handed = written
+            if sync is None:
+                f.write(data)
             f.flush()
+            if sync is not None:
+                sync.close()
             os.fsync(f.fileno())
         os.replace(tmp, out_dir / Path(shard).name)
     return time.perf_counter() - t0, cpu_seconds() - c0, system_seconds() - s0
@@ -250,7 +272,7 @@ def main() -> None:
         floor_runs.append(io_floor(data, work / "build-w1", floor_dir))
         shutil.rmtree(floor_dir, ignore_errors=True)
         drop_cache(files)
-        plain_runs.append(io_floor(data, work / "build-w1", floor_dir, prefetched=False))
+        plain_runs.append(io_floor(data, work / "build-w1", floor_dir, interleaved=False))
     t_build, c_build = float(np.median([r.wall for r in runs])), float(np.median([r.cpu for r in runs]))
     t_build_tables, manifest = runs[-1].tables, runs[-1].manifest
     t_ref, c_ref = float(np.median([r[0] for r in ref_runs])), float(np.median([r[1] for r in ref_runs]))
@@ -308,7 +330,7 @@ def main() -> None:
           "for its reads and writes, which the build pays too)")
     print("  per round, ms/sample wall: build " + " ".join(f"{r.wall / n * 1e3:.1f}" for r in runs)
           + " | floor " + " ".join(f"{f[0] / n * 1e3:.1f}" for f in floor_runs))
-    print(f"  against a floor that reads without the prefetch (as stops before 12 measured it): {plain_floor:.2f}x "
+    print(f"  against the floor of stops 12-14 (each shard written whole after its reads, then fsynced): {plain_floor:.2f}x "
           "(floor " + " ".join(f"{f[0] / n * 1e3:.1f}" for f in plain_runs) + " ms/sample)")
     print(f"shard / input bytes   : {ratio_bytes:6.3f}    (target <= 0.75; {c['shard_bytes'] / 1e6:.1f} MB / "
           f"{c['input_bytes'] / 1e6:.1f} MB)")

@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import struct
+import threading
 import zipfile
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -168,37 +169,92 @@ class ShardCodec:
         return Blosc(cname=self.cname, clevel=self.clevel, shuffle=mode[self.shuffle(dtype, name)], blocksize=0)
 
 
-#: Bytes between two hints to the OS to start writing a shard to disk (:class:`_HashingWriter`).
-_WRITEBACK_BYTES: Final[int] = 8 << 20
+#: Bytes written between two background ``fdatasync`` calls of a shard (:class:`BackgroundSync`).
+SYNC_BYTES: Final[int] = 8 << 20
+
+
+class BackgroundSync:
+    """Makes a file being written durable behind its writer: a thread ``fdatasync``s it up to the
+    latest position handed to :meth:`advance`, then drops the synced pages from the page cache
+    (``POSIX_FADV_DONTNEED``: they are clean, the build never reads them back).
+
+    The disk's work (on a VM, the host writing the bytes out) then overlaps with the writer's
+    computing, and the writer's final ``fsync`` waits only for what came after the last sync (a
+    shard's ``fsync`` measured about 120 ms per 160 MB without this, a fifth of a build's wall time).
+    The thread holds no lock while it syncs (``fdatasync`` releases the GIL) and never touches the
+    writer's buffer, only the file descriptor; the writer must flush its buffer before :meth:`advance`.
+    """
+
+    def __init__(self, fd: int) -> None:
+        self._fd = fd
+        self._cv = threading.Condition()
+        self._target = 0         # bytes handed over (flushed to the OS) so far
+        self._synced = 0         # bytes made durable so far
+        self._closing = False
+        self._error: OSError | None = None
+        self._thread = threading.Thread(target=self._run, name="flowgt-shard-sync", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._target == self._synced and not self._closing:
+                    self._cv.wait()
+                if self._target == self._synced:
+                    return
+                target = self._target
+            try:
+                os.fdatasync(self._fd)
+                if hasattr(os, "posix_fadvise"):
+                    os.posix_fadvise(self._fd, 0, target, os.POSIX_FADV_DONTNEED)
+            except OSError as e:
+                with self._cv:
+                    self._error = e
+                return
+            with self._cv:
+                self._synced = target
+
+    def advance(self, pos: int) -> None:
+        """Ask for the first ``pos`` bytes (already flushed to the OS) to be made durable."""
+        with self._cv:
+            self._target = max(self._target, pos)
+            self._cv.notify()
+
+    def close(self) -> None:
+        """Wait for the thread to sync what it was given and stop; raises the ``OSError`` a sync met."""
+        with self._cv:
+            self._closing = True
+            self._cv.notify()
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
 
 
 class _HashingWriter:
-    """A forward-only binary file that hashes what it writes and has the OS write it out behind it.
+    """A forward-only binary file that hashes what it writes and makes it durable behind it.
 
     Written front to back (:class:`_StoredZip` never seeks), so the digest
     (:data:`~nusc_flowgt.schema.DIGEST`) of the bytes written is the file's, with no second read.
-    Every :data:`_WRITEBACK_BYTES` the written range is handed to the OS (``POSIX_FADV_DONTNEED``: start writing it back now and keep it out of the
-    page cache), so the final ``fsync`` waits for the last few MB rather than the whole shard.
+    Every :data:`SYNC_BYTES` the written bytes are handed to a :class:`BackgroundSync`, so the
+    final ``fsync`` (:meth:`close`) waits for the last few MB rather than the whole shard.
     """
 
     def __init__(self, f: Any) -> None:
         self._f = f
         self._pos = 0
-        self._synced = 0
+        self._handed = 0
         self.digest = new_digest()
+        self._sync = BackgroundSync(f.fileno())
 
     def write(self, data: Any) -> int:
         self._f.write(data)
         self.digest.update(data)
         n = memoryview(data).nbytes
         self._pos += n
-        if self._pos - self._synced >= _WRITEBACK_BYTES and hasattr(os, "posix_fadvise"):
+        if self._pos - self._handed >= SYNC_BYTES:
             self._f.flush()
-            try:
-                os.posix_fadvise(self._f.fileno(), self._synced, self._pos - self._synced, os.POSIX_FADV_DONTNEED)
-            except OSError:
-                pass
-            self._synced = self._pos
+            self._sync.advance(self._pos)
+            self._handed = self._pos
         return n
 
     def tell(self) -> int:
@@ -206,6 +262,24 @@ class _HashingWriter:
 
     def flush(self) -> None:
         self._f.flush()
+
+    def close(self) -> None:
+        """Flush, wait for the background sync, ``fsync`` the rest and close the file."""
+        try:
+            self._f.flush()
+            self._sync.close()
+            os.fsync(self._f.fileno())
+        finally:
+            self._f.close()
+
+    def abort(self) -> None:
+        """Stop the background sync (errors ignored: the file is being given up) and close the file."""
+        try:
+            self._sync.close()
+        except OSError:
+            pass
+        finally:
+            self._f.close()
 
 
 try:  # CRC-32 of the zip entries: ISA-L's SIMD implementation (about 7x zlib's), the same values
@@ -348,13 +422,13 @@ class ZipZarrWriter:
             self.put(key, json.dumps(doc, allow_nan=True, indent=indent).encode())
 
     def close(self) -> None:
+        """Write the zip's directory, make the file durable and close it."""
         self.zf.close()
-        self._raw.flush()
-        os.fsync(self._raw.fileno())
-        self._raw.close()
+        self._hashed.close()
 
     def abort(self) -> None:
-        self._raw.close()
+        """Close the file as it is (the caller removes it)."""
+        self._hashed.abort()
 
 
 #: Samples a per-point staging buffer holds when it grows (:meth:`_ChunkStream.reserve`).
@@ -1001,4 +1075,4 @@ class BuildReader:
 
 
 __all__ = ["BuildReader", "ShardFile", "ShardWriter", "ShardCodec", "read_pcd_bin", "time_lag_seconds", "open_shard",
-           "read_shard_index", "advise_files", "prefetch", "write_atomic", "write_parquet_atomic", "remove_path", "fsync_dir"]
+           "read_shard_index", "advise_files", "prefetch", "BackgroundSync", "SYNC_BYTES", "write_atomic", "write_parquet_atomic", "remove_path", "fsync_dir"]

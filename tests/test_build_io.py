@@ -260,3 +260,66 @@ def test_read_pcd_bin_into_a_reused_buffer(tmp_path: Path) -> None:
     path.write_bytes(rows[:3].tobytes() + b"\0" * 8)               # not whole points
     with pytest.raises(FlowGTError, match="not a whole number"):
         read_pcd_bin(path, buf)
+
+
+def test_a_shard_is_synced_behind_its_writes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A background thread makes the shard durable while it is written (not only at the end); the final
+    fsync comes after the last background sync, and the file is byte-identical to one written without."""
+    import os
+    import threading
+
+    import nusc_flowgt.io as io
+
+    events: list[tuple[str, str]] = []             # (call, thread name) in order
+    real_datasync, real_fsync = os.fdatasync, os.fsync
+
+    def datasync(fd: int) -> None:
+        real_datasync(fd)
+        events.append(("fdatasync", threading.current_thread().name))
+
+    def fsync(fd: int) -> None:
+        real_fsync(fd)
+        events.append(("fsync", threading.current_thread().name))
+
+    rng = np.random.default_rng(4)
+    samples = [_sample(rng, 3000, 3) for _ in range(6)]
+
+    def write(path: Path) -> None:
+        w = ShardWriter(path, K, ShardCodec(point_chunk=500), {"scene_name": "s"})
+        for i, (pts, inst) in enumerate(samples):
+            w.add_sample(f"t{i}", pts, inst, np.array([3000]), np.zeros(1, np.float32), 0)
+        w.finish()
+
+    write(tmp_path / "plain.zarr.zip")            # default SYNC_BYTES: more than this shard, no background sync
+    monkeypatch.setattr(os, "fdatasync", datasync)
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(io, "SYNC_BYTES", 20_000)
+    write(tmp_path / "synced.zarr.zip")
+    calls = [c for c, _ in events]
+    assert calls.count("fdatasync") >= 1 and calls.index("fsync") > max(i for i, c in enumerate(calls)
+                                                                        if c == "fdatasync")
+    assert {t for c, t in events if c == "fdatasync"} == {"flowgt-shard-sync"}
+    assert events[calls.index("fsync")][1] == threading.current_thread().name
+    assert (tmp_path / "synced.zarr.zip").read_bytes() == (tmp_path / "plain.zarr.zip").read_bytes()
+
+
+def test_background_sync_reports_a_failed_sync(tmp_path: Path) -> None:
+    import os
+
+    from nusc_flowgt.io import BackgroundSync
+
+    with open(tmp_path / "f", "wb") as f:
+        sync = BackgroundSync(f.fileno())
+        f.write(b"x" * 100)
+        f.flush()
+        sync.advance(100)
+        sync.close()                              # returns once the first 100 bytes are synced
+    r, w = os.pipe()                              # fdatasync of a pipe fails (EINVAL)
+    try:
+        sync = BackgroundSync(w)
+        sync.advance(1)
+        with pytest.raises(OSError):
+            sync.close()
+    finally:
+        os.close(r)
+        os.close(w)
