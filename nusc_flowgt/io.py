@@ -1075,4 +1075,5 @@ class BuildReader:
 
 
 __all__ = ["BuildReader", "ShardFile", "ShardWriter", "ShardCodec", "read_pcd_bin", "time_lag_seconds", "open_shard",
-           "read_shard_index", "advise_files", "prefetch", "BackgroundSync", "SYNC_BYTES", "write_atomic", "write_parquet_atomic", "remove_path", "fsync_dir"]
+           "read_shard_index", "advise_files", "prefetch", "BackgroundSync", "SYNC_BYTES", "write_atomic",
+           "write_parquet_atomic", "remove_path", "fsync_dir"]
