@@ -203,14 +203,18 @@ def _grid_consts(grid: npt.NDArray[np.float64], ny: int) -> tuple[int, float, fl
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _cell_key(x: float, y: float, x0: float, y0: float, inv: float, lastx: float, lasty: float, nyb: int) -> int:
-    """The key of float64 point ``x, y`` within its group's cells (:func:`member_boxes`)."""
+    """The key of float64 point ``x, y`` within its group's cells (:func:`member_boxes`), int32.
+
+    The clamped cell coordinates are converted to int32, not int64: x86-64 has SIMD conversions of
+    float64 to int32 only (before AVX-512), so a loop of these keys compiles to SIMD code (about twice
+    as fast, measured); the values are the same (a group's keys are far below 2**31)."""
     fx = (x - x0) * inv
     fy = (y - y0) * inv
     fx = fx if fx <= lastx else lastx    # noqa: FURB136 - not min(): NaN -> last
     fx = fx if fx >= 0.0 else 0.0        # noqa: FURB136
     fy = fy if fy <= lasty else lasty    # noqa: FURB136
     fy = fy if fy >= 0.0 else 0.0        # noqa: FURB136
-    return int(fx) * nyb + int(fy)
+    return np.int32(fx) * np.int32(nyb) + np.int32(fy)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -386,8 +390,9 @@ def _column_keys(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], n: in
                  ny: int, key0: int, key: NDArrayI32) -> None:
     """``key[i] = key0 + key of (xs[i], ys[i])`` (:func:`_cell_key`) for ``i < n``."""
     nyb, x0, y0, inv, lastx, lasty = _grid_consts(grid, ny)
+    k0 = np.int32(key0)
     for i in range(n):
-        key[i] = key0 + _cell_key(np.float64(xs[i]), np.float64(ys[i]), x0, y0, inv, lastx, lasty, nyb)
+        key[i] = k0 + _cell_key(np.float64(xs[i]), np.float64(ys[i]), x0, y0, inv, lastx, lasty, nyb)
 
 
 @numba.njit(cache=True, nogil=True)
