@@ -439,6 +439,20 @@ _STAGING_SAMPLES: Final[int] = 2
 _FILL_PROBE_BYTES: Final[int] = 4096
 
 
+#: The encoding of an all-zero chunk per (codec configuration, dtype, shape), per process: about
+#: 0.2 ms to make for a per-point chunk, otherwise paid by every array of every scene's shard.
+_FILL_ENCODINGS: dict[tuple[str, str, tuple[int, ...]], bytes] = {}
+
+
+def _fill_encoding(encoder: Any, block: np.ndarray) -> bytes:
+    """``encoder.encode`` of an all-zero array like ``block`` (a numcodecs codec: its config is the key)."""
+    key = (json.dumps(encoder.get_config(), sort_keys=True), block.dtype.str, block.shape)
+    enc = _FILL_ENCODINGS.get(key)
+    if enc is None:
+        enc = _FILL_ENCODINGS.setdefault(key, bytes(encoder.encode(np.zeros_like(block))))
+    return enc
+
+
 class _ChunkStream:
     """Appends rows to one array along axis 0, encoding and writing each chunk when it is full.
 
@@ -524,7 +538,7 @@ class _ChunkStream:
                 and not block.view(np.uint8).any()
         else:
             if self._fill_encoded is None:
-                self._fill_encoded = bytes(self.encoder.encode(np.zeros_like(block)))
+                self._fill_encoded = _fill_encoding(self.encoder, block)
             is_fill = data == self._fill_encoded
         if not is_fill:
             self.out.put(f"{self.name}/c/{self.n_chunks}{self.suffix}", data)
