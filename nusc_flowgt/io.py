@@ -173,6 +173,11 @@ class ShardCodec:
 SYNC_BYTES: Final[int] = 8 << 20
 
 
+def _datasync(fd: int) -> None:
+    """``fdatasync`` where the OS has it (not macOS), else ``fsync``."""
+    getattr(os, "fdatasync", os.fsync)(fd)
+
+
 class BackgroundSync:
     """Makes a file being written durable behind its writer: a thread ``fdatasync``s it up to the
     latest position handed to :meth:`advance`, then drops the synced pages from the page cache
@@ -204,10 +209,10 @@ class BackgroundSync:
                     return
                 target = self._target
             try:
-                os.fdatasync(self._fd)
+                _datasync(self._fd)
                 if hasattr(os, "posix_fadvise"):
                     os.posix_fadvise(self._fd, 0, target, os.POSIX_FADV_DONTNEED)
-            except OSError as e:
+            except OSError as e:       # raised by close(), in the writer's thread
                 with self._cv:
                     self._error = e
                 return
