@@ -210,12 +210,15 @@ class BackgroundSync:
                 target = self._target
             try:
                 _datasync(self._fd)
-                if hasattr(os, "posix_fadvise"):
-                    os.posix_fadvise(self._fd, 0, target, os.POSIX_FADV_DONTNEED)
             except OSError as e:       # raised by close(), in the writer's thread
                 with self._cv:
                     self._error = e
                 return
+            if hasattr(os, "posix_fadvise"):
+                try:
+                    os.posix_fadvise(self._fd, 0, target, os.POSIX_FADV_DONTNEED)
+                except OSError:        # advice only
+                    pass
             with self._cv:
                 self._synced = target
 
@@ -269,10 +272,13 @@ class _HashingWriter:
         self._f.flush()
 
     def close(self) -> None:
-        """Flush, wait for the background sync, ``fsync`` the rest and close the file."""
+        """Flush, wait for the background sync, ``fsync`` the rest and close the file (the sync thread
+        is stopped and the file closed whatever fails)."""
         try:
-            self._f.flush()
-            self._sync.close()
+            try:
+                self._f.flush()
+            finally:
+                self._sync.close()
             os.fsync(self._f.fileno())
         finally:
             self._f.close()

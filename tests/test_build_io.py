@@ -301,6 +301,11 @@ def test_a_shard_is_synced_behind_its_writes(tmp_path: Path, monkeypatch: pytest
     assert {t for c, t in events if c == "fdatasync"} == {"flowgt-shard-sync"}
     assert events[calls.index("fsync")][1] == threading.current_thread().name
     assert (tmp_path / "synced.zarr.zip").read_bytes() == (tmp_path / "plain.zarr.zip").read_bytes()
+    w = ShardWriter(tmp_path / "given-up.zarr.zip", K, ShardCodec(point_chunk=500), {"scene_name": "s"})
+    w.add_sample("t0", *samples[0], np.array([3000]), np.zeros(1, np.float32), 0)
+    w.abort()
+    assert not list(tmp_path.glob("*given-up*"))
+    assert not [t for t in threading.enumerate() if t.name == "flowgt-shard-sync"]   # every sync thread stopped
 
 
 def test_background_sync_reports_a_failed_sync(tmp_path: Path) -> None:
