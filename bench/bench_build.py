@@ -10,7 +10,7 @@ Compares, per core and in one run:
 * build-infos against the **I/O floor**: read the same sweep files the way the build reads them
   (``read_pcd_bin`` into one reused buffer, the next sample's window prefetched while the current one
   is read) and write the same bytes (the shards') the way the build writes them: each sample's share
-  after its reads, made durable behind the writes as the build does (``BackgroundSync``), one fsync and
+  after its reads, made durable behind the writes as the build does (``SyncedWriter``), one fsync and
   rename per shard (target: within 2x). Without the prefetch, or with each shard written whole and
   then fsynced, the floor would be slower (measured; the second is printed too), and the ratio would
   flatter the build;
@@ -53,7 +53,7 @@ sys.path.insert(0, str(ROOT))
 
 from _devkit_reference import devkit_labels  # noqa: E402  (bench/ is on sys.path when run as a script)
 from nusc_flowgt.build import BuildConfig, BuildProgress, build_infos  # noqa: E402
-from nusc_flowgt.io import SYNC_BYTES, BackgroundSync, advise_files, prefetch, read_pcd_bin  # noqa: E402
+from nusc_flowgt.io import SyncedWriter, advise_files, prefetch, read_pcd_bin  # noqa: E402
 
 TRAINVAL_SAMPLES = 34_149
 VERSION = "v1.0-mini"
@@ -102,10 +102,10 @@ def io_floor(dataroot: Path, build_out: Path, out_dir: Path, interleaved: bool =
 
     ``interleaved`` (the floor the target is measured against): the build's write pattern without its
     computing. After each sample's reads, that sample's share of the shard's bytes is written, made
-    durable behind the writes by the same :class:`~nusc_flowgt.io.BackgroundSync` every
-    :data:`~nusc_flowgt.io.SYNC_BYTES`, and the shard is fsynced and renamed at its end. Without:
-    each shard is written whole after its samples' reads, then fsynced (the floor of stops 12-14,
-    which waited for the whole shard's sync and so flattered the build)."""
+    durable behind the writes by the build's own writer (:class:`~nusc_flowgt.io.SyncedWriter`), and the
+    shard is fsynced and renamed at its end. Without: each shard is written whole after its samples'
+    reads, then fsynced (the floor of stops 12-14, which waited for the whole shard's sync and so
+    flattered the build)."""
     import pyarrow.parquet as pq
 
     manifest = json.loads((build_out / "manifest.json").read_text())
@@ -124,26 +124,22 @@ def io_floor(dataroot: Path, build_out: Path, out_dir: Path, interleaved: bool =
         data = memoryview(payload[shard])
         share = -(-len(data) // len(samples))   # bytes written after each sample's reads (interleaved)
         tmp = out_dir / (Path(shard).name + ".tmp")
-        with open(tmp, "wb") as f:
-            sync = BackgroundSync(f.fileno()) if interleaved else None
-            written = handed = 0
-            for i, paths in enumerate(samples):
-                if i + 1 < len(samples):
-                    prefetch([dataroot / rel for rel in samples[i + 1]])
-                for rel in paths:
-                    read_pcd_bin(dataroot / rel, buf)
-                if sync is not None:
-                    written += f.write(data[i * share:(i + 1) * share])
-                    if written - handed >= SYNC_BYTES:
-                        f.flush()
-                        sync.advance(written)
-                        handed = written
-            if sync is None:
+        f = open(tmp, "wb")
+        w = SyncedWriter(f) if interleaved else None
+        for i, paths in enumerate(samples):
+            if i + 1 < len(samples):
+                prefetch([dataroot / rel for rel in samples[i + 1]])
+            for rel in paths:
+                read_pcd_bin(dataroot / rel, buf)
+            if w is not None:
+                w.write(data[i * share:(i + 1) * share])
+        if w is not None:
+            w.close()                            # flush, the background sync's rest, fsync, close
+        else:
+            with f:
                 f.write(data)
-            f.flush()
-            if sync is not None:
-                sync.close()
-            os.fsync(f.fileno())
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, out_dir / Path(shard).name)
     return time.perf_counter() - t0, cpu_seconds() - c0, system_seconds() - s0
 

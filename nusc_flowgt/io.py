@@ -69,7 +69,7 @@ def advise_files(paths: Sequence[str | os.PathLike[str]], advice: int, datasync:
             continue
         try:
             if datasync:
-                os.fdatasync(fd)
+                _datasync(fd)
             os.posix_fadvise(fd, 0, 0, advice)
         except OSError:
             pass
@@ -238,25 +238,24 @@ class BackgroundSync:
             raise self._error
 
 
-class _HashingWriter:
-    """A forward-only binary file that hashes what it writes and makes it durable behind it.
+class SyncedWriter:
+    """A forward-only binary file made durable behind its writes: every :data:`SYNC_BYTES` written,
+    the bytes are flushed to the OS and handed to a :class:`BackgroundSync`, so the final ``fsync``
+    (:meth:`close`) waits for the last few MB rather than the whole file. The shards' writer (and the
+    I/O floor of ``bench/bench_build.py``, which must write the way the build does).
 
-    Written front to back (:class:`_StoredZip` never seeks), so the digest
-    (:data:`~nusc_flowgt.schema.DIGEST`) of the bytes written is the file's, with no second read.
-    Every :data:`SYNC_BYTES` the written bytes are handed to a :class:`BackgroundSync`, so the
-    final ``fsync`` (:meth:`close`) waits for the last few MB rather than the whole shard.
+    Args:
+        f: a binary file open for writing, written only through this object from now on.
     """
 
     def __init__(self, f: Any) -> None:
         self._f = f
         self._pos = 0
         self._handed = 0
-        self.digest = new_digest()
         self._sync = BackgroundSync(f.fileno())
 
     def write(self, data: Any) -> int:
         self._f.write(data)
-        self.digest.update(data)
         n = memoryview(data).nbytes
         self._pos += n
         if self._pos - self._handed >= SYNC_BYTES:
@@ -291,6 +290,22 @@ class _HashingWriter:
             pass
         finally:
             self._f.close()
+
+
+class _HashingWriter(SyncedWriter):
+    """A :class:`SyncedWriter` that hashes what it writes.
+
+    Written front to back (:class:`_StoredZip` never seeks), so the digest
+    (:data:`~nusc_flowgt.schema.DIGEST`) of the bytes written is the file's, with no second read.
+    """
+
+    def __init__(self, f: Any) -> None:
+        super().__init__(f)
+        self.digest = new_digest()
+
+    def write(self, data: Any) -> int:
+        self.digest.update(data)
+        return super().write(data)
 
 
 try:  # CRC-32 of the zip entries: ISA-L's SIMD implementation (about 7x zlib's), the same values
@@ -1102,5 +1117,5 @@ class BuildReader:
 
 
 __all__ = ["BuildReader", "ShardFile", "ShardWriter", "ShardCodec", "read_pcd_bin", "time_lag_seconds", "open_shard",
-           "read_shard_index", "advise_files", "prefetch", "BackgroundSync", "SYNC_BYTES", "write_atomic",
-           "write_parquet_atomic", "remove_path", "fsync_dir"]
+           "read_shard_index", "advise_files", "prefetch", "BackgroundSync", "SyncedWriter", "SYNC_BYTES",
+           "write_atomic", "write_parquet_atomic", "remove_path", "fsync_dir"]
