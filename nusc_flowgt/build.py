@@ -20,6 +20,7 @@ Output bytes depend only on the inputs and the config (not on the executor, work
 from __future__ import annotations
 
 import dataclasses
+import functools
 import gc
 import hashlib
 import json
@@ -543,6 +544,23 @@ def _software() -> dict[str, str]:
 
 # ---------------------------------------------------------------- the build
 
+def _os_errors_stop_the_build(fn: Callable[..., Manifest]) -> Callable[..., Manifest]:
+    """``fn`` with an ``OSError`` (a full or failing disk, a file gone or unreadable) turned into a
+    :class:`FlowGTError` that names the file and what to do (the ``OSError`` is its cause). The shard
+    being written is removed by its writer; the finished ones stay for ``--resume``."""
+    @functools.wraps(fn)
+    def run(*args: Any, **kwargs: Any) -> Manifest:
+        try:
+            return fn(*args, **kwargs)
+        except OSError as err:
+            where = f": {err.filename}" if err.filename else ""
+            raise FlowGTError(f"the build stopped on a read or write error ({err.strerror or err}{where}). Fix "
+                              "the cause (a full disk: free space there) and run the same command again; with "
+                              "--resume the shards already finished are kept") from err
+    return run
+
+
+@_os_errors_stop_the_build
 def build_infos(dataroot: Path | str, version: str, out: Path | str, config: BuildConfig | None = None,
                 workers: int = 1, resume: bool = False, skip_invalid: bool = False,
                 splits: Sequence[str] | None = None, progress: ProgressFn | None = None,
@@ -573,7 +591,8 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
     Raises:
         FlowGTError: a wrong dataroot/version/table, invalid input files (without ``skip_invalid``),
             or an output folder holding something else, an unknown executor, Ray missing; in all these
-            cases nothing is written.
+            cases nothing is written. Also a read or write error (``OSError``, its cause) met while
+            building: the shard being written is removed, the finished ones are kept for ``resume``.
     """
     config = config or BuildConfig()
     dataroot = Path(dataroot).expanduser().resolve()

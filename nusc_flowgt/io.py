@@ -272,13 +272,17 @@ class SyncedWriter:
 
     def close(self) -> None:
         """Flush, wait for the background sync, ``fsync`` the rest and close the file (the sync thread
-        is stopped and the file closed whatever fails)."""
+        is stopped and the file closed whatever fails). An ``OSError`` of the syncs names the file."""
         try:
             try:
                 self._f.flush()
             finally:
                 self._sync.close()
             os.fsync(self._f.fileno())
+        except OSError as e:
+            if e.filename is None:
+                raise OSError(e.errno, e.strerror, getattr(self._f, "name", None)) from e
+            raise
         finally:
             self._f.close()
 

@@ -236,6 +236,36 @@ def test_a_sweep_file_that_grows_during_the_build_is_reported(tmp_path: Path, sy
     assert gc.get_freeze_count() == 0          # what the build froze for its duration is thawed again
 
 
+def test_a_disk_error_while_a_shard_is_synced_stops_the_build_clearly(tmp_path: Path, ref: Path,
+                                                                      synthetic_mini: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    # A full disk met by a shard's sync: a message with the file and what to do, no half-written shard,
+    # and a rerun with --resume gives the uninterrupted build.
+    import errno
+
+    import nusc_flowgt.io as io_mod
+
+    real = os.fsync
+    failed: list[int] = []
+
+    def full(fd: int) -> None:
+        name = os.path.basename(os.readlink(f"/proc/self/fd/{fd}"))
+        if not failed and name.startswith(".tmp-") and name.endswith(".zarr.zip"):
+            failed.append(fd)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(fd)
+
+    monkeypatch.setattr(io_mod, "SYNC_BYTES", 1 << 40)   # the shard's own fsync is its only sync
+    monkeypatch.setattr(os, "fsync", full)
+    out = tmp_path / "out"
+    with pytest.raises(FlowGTError, match=r"No space left on device: .*shards/\.tmp-.*\.zarr\.zip.*--resume"):
+        build_infos(synthetic_mini, VERSION, out, splits=list(SPLITS))
+    assert failed and not (out / "manifest.json").exists() and not list((out / "shards").glob(".tmp-*"))
+    monkeypatch.undo()
+    build_infos(synthetic_mini, VERSION, out, splits=list(SPLITS), resume=True)
+    assert tree_digest(out) == tree_digest(ref)
+
+
 # ------------------------------------------------------------------ determinism: SIGKILL + resume, workers
 
 _KILLER = textwrap.dedent("""
