@@ -262,8 +262,7 @@ def _flow_of(m: dict[str, Any], which: str) -> dict[str, Any]:
     """An eval's flow metrics of ``which`` (``model`` / ``zero_flow``), with ``past`` = the dynamic
     foreground of the sweeps before the keyframe (None for evals without it)."""
     f = dict(m["flow"][which])
-    past = (m["flow"].get("past_sweeps") or {}).get(which)
-    f["past"] = None if past is None else past["by_segment"]["dynamic_fg"]
+    f["past"] = f.get("dynamic_fg_past_sweeps")
     return f
 
 

@@ -72,17 +72,13 @@ def _json_safe(x: Any) -> Any:
 class FlowEvaluation:
     """Scene-flow metrics of the model and of the zero-flow baseline on the same points.
 
-    ``model_past`` / ``zero_flow_past``: the same on the points of the sweeps before the keyframe
-    (time lag > 0): the keyframe sweep's GT flow is 0 by definition, so its points only dilute the
-    dynamic EPE of a model that predicts 0 there. The headline dynamic EPE,
-    ``model.dynamic_past`` (``FlowMetrics.headline_dynamic``), is the same number as
-    ``model_past.by_segment[DYNAMIC_FG]``.
+    The headline dynamic EPE, ``model.dynamic_past`` (``FlowMetrics.headline_dynamic``), leaves the
+    keyframe sweep's points out: their GT flow is 0 by definition, so they only dilute the dynamic
+    EPE of a model that predicts 0 there; ``model.by_segment[DYNAMIC_FG]`` keeps them.
     """
 
     model: FlowMetrics
     zero_flow: FlowMetrics
-    model_past: FlowMetrics | None = None
-    zero_flow_past: FlowMetrics | None = None
 
 
 @dataclass
@@ -163,7 +159,6 @@ def run_model(model: FlowDet, source: SampleSource, *, batch_size: int = 1, num_
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers,
                         collate_fn=_collate_keep_samples)
     acc_model, acc_zero = FlowAccumulator(eps=rel_eps), FlowAccumulator(eps=rel_eps)
-    past_model, past_zero = FlowAccumulator(eps=rel_eps), FlowAccumulator(eps=rel_eps)
     det = DetectionInputs([], [], [], [], [], {})
     with progress_bar(enabled=progress, unit="samples") as bar:
         task = bar.add_task("eval", total=len(source), losses="")
@@ -174,7 +169,6 @@ def run_model(model: FlowDet, source: SampleSource, *, batch_size: int = 1, num_
             for b, (s, d) in enumerate(zip(samples, model.detect(out))):
                 mask = in_range_mask(cfg, s.points)
                 _add_flow(acc_model, acc_zero, s, flow[offsets[b]:offsets[b + 1]], mask)
-                _add_flow(past_model, past_zero, s, flow[offsets[b]:offsets[b + 1]], mask & (s.sweep_index > 0))
                 g, gc = gt_boxes_for_eval(cfg, s)
                 det.gt_boxes.append(g)
                 det.gt_classes.append(gc)
@@ -183,7 +177,7 @@ def run_model(model: FlowDet, source: SampleSource, *, batch_size: int = 1, num_
                 det.pred_scores.append(d.scores.astype(np.float64))
                 det.results[s.token] = detections_to_nusc(d, s.token, s.global_T_W)
             bar.update(task, advance=len(samples))
-    return FlowEvaluation(acc_model.result(), acc_zero.result(), past_model.result(), past_zero.result()), det
+    return FlowEvaluation(acc_model.result(), acc_zero.result()), det
 
 
 def devkit_detection(results_path: Path, dataroot: Path, version: str, split: str, out_dir: Path
@@ -348,10 +342,7 @@ def _evaluate_into(out: Path, run: Path, shards: Path | str, split: str, version
                       "it predicts dynamic, else 0",
             "headline_dynamic": "dynamic_fg_past_sweeps: dynamic foreground without the keyframe sweep's points "
                                 "(GT flow 0 by definition); by_segment.dynamic_fg keeps them",
-            "model": flow.model.to_dict(), "zero_flow": flow.zero_flow.to_dict(),
-            "past_sweeps": None if flow.model_past is None or flow.zero_flow_past is None else {
-                "points": "the same points less the keyframe sweep's (time lag > 0; their GT flow is 0)",
-                "model": flow.model_past.to_dict(), "zero_flow": flow.zero_flow_past.to_dict()}},
+            "model": flow.model.to_dict(), "zero_flow": flow.zero_flow.to_dict()},
         "detection": {
             "iou": {**iou.to_dict(curves=False), "thresholds": dict(IOU_THRESHOLDS),
                     "gt_filter": "annotated, num_lidar_pts > 0, center inside the model's BEV range"},

@@ -17,11 +17,12 @@ ablation = importlib.util.module_from_spec(_SPEC)
 _SPEC.loader.exec_module(ablation)
 
 
-def _flow(epe_dyn: float) -> dict[str, Any]:
+def _flow(epe_dyn: float, epe_past: float) -> dict[str, Any]:
     seg = {"count": 10, "EPE": epe_dyn, "AccS": 0.1, "AccR": 0.2, "Outliers": 0.5, "ROutliers": 0.4}
     return {"overall": dict(seg, EPE=epe_dyn / 2), "by_segment": {"background": dict(seg, EPE=0.0),
                                                                   "static_fg": dict(seg, EPE=0.01),
                                                                   "dynamic_fg": seg},
+            "dynamic_fg_past_sweeps": dict(seg, EPE=epe_past),
             "threeway": {"EPE_3way": epe_dyn / 3}, "bucketed": {"mean_dynamic_norm_EPE": 0.5}}
 
 
@@ -30,11 +31,9 @@ def _metrics(bus_dist: float, bus_iou: float | None, mean_ap: float, nds: float,
     classes = {c: {"AP": 0.0, "num_gt": 3, "num_pred": 5, "iou_threshold": 0.5} for c in DETECTION_CLASSES}
     classes["bus"]["AP"] = bus_iou
     dist = {c: (bus_dist if c == "bus" else 0.0) for c in DETECTION_CLASSES}
-    past = {"model": {"by_segment": {"dynamic_fg": {"EPE": 1.5 * epe_dyn}}},
-            "zero_flow": {"by_segment": {"dynamic_fg": {"EPE": 3.0}}}}
     return {"detection": {"iou": {"mAP": 0.1, "classes": classes},
                           "nuscenes": {"mean_dist_aps": dist, "mean_ap": mean_ap, "nd_score": nds}},
-            "flow": {"model": _flow(epe_dyn), "zero_flow": _flow(2.0), "past_sweeps": past}}
+            "flow": {"model": _flow(epe_dyn, 1.5 * epe_dyn), "zero_flow": _flow(2.0, 3.0)}}
 
 
 def test_quick_defaults_and_explicit_values() -> None:

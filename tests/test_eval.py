@@ -65,10 +65,8 @@ def test_pooled_flow_metrics_point_by_point(run: Path) -> None:
     # the same without the keyframe sweep's points (GT 0 there): the zero-flow dynamic EPE rises
     dyn_past = dyn & past_a
     assert 0 < dyn_past.sum() < dyn.sum()
-    assert flow.zero_flow_past.by_segment[Segment.DYNAMIC_FG].epe == pytest.approx(norm[dyn_past].mean(), rel=1e-9)
-    assert flow.model_past.by_segment[Segment.DYNAMIC_FG].epe == pytest.approx(epe[dyn_past].mean(), rel=1e-5)
     assert norm[dyn_past].mean() > norm[dyn].mean()
-    # the headline dynamic EPE is that same number, kept inside each FlowMetrics
+    # the headline dynamic EPE is that number, kept inside each FlowMetrics
     assert flow.zero_flow.dynamic_past.epe == pytest.approx(norm[dyn_past].mean(), rel=1e-9)
     assert flow.model.headline_dynamic.epe == pytest.approx(epe[dyn_past].mean(), rel=1e-5)
     # av2 three-way in the 35 m box, recomputed: foreground split by ||o_gt|| / lag >= 0.5 m/s
@@ -117,9 +115,8 @@ def test_eval_and_report_cli(run: Path, build: Path, synthetic_mini: Path, tmp_p
         assert m["flow"][side]["rel_eps"] == 1e-10
         assert m["flow"][side]["av2_threeway_box"]["box_half_size_m"] == 35.0
         assert m["flow"][side]["bucketed_ref_lag"]["reference_lag_s"] == pytest.approx(0.1)
-        # the headline dynamic EPE equals the past-sweeps figure the file already had
-        assert m["flow"][side]["dynamic_fg_past_sweeps"]["EPE"] == pytest.approx(
-            m["flow"]["past_sweeps"][side]["by_segment"]["dynamic_fg"]["EPE"], rel=1e-12)
+        # the headline leaves the keyframe sweep out (GT 0 there), so it is above the whole segment's
+        assert m["flow"][side]["dynamic_fg_past_sweeps"]["count"] < m["flow"][side]["by_segment"]["dynamic_fg"]["count"]
     iou = m["detection"]["iou"]
     assert set(iou["classes"]) == set(DETECTION_CLASSES) and "mAP" in iou
     nus = m["detection"]["nuscenes"]
