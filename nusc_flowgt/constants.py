@@ -26,6 +26,25 @@ CATEGORY_TO_DETECTION: Final[dict[str, str]] = {
     "vehicle.truck": "truck",
 }
 
+#: The class of an annotated object whose category has no detection class (OpenPCDet's name): an
+#: ambulance or police car, a wheelchair, stroller or personal mobility device, an animal, debris, a
+#: pushable / pullable object, a bicycle rack. Its points get scene-flow GT like any object's;
+#: detection training (heatmap targets, GT sampling) and detection evaluation skip it.
+IGNORE_CLASS: Final[str] = "ignore"
+
+#: The nuScenes v1.0 categories without a detection class (their instances have class ``ignore``).
+IGNORE_CATEGORIES: Final[tuple[str, ...]] = (
+    "human.pedestrian.wheelchair", "human.pedestrian.stroller", "human.pedestrian.personal_mobility",
+    "animal", "vehicle.emergency.ambulance", "vehicle.emergency.police",
+    "movable_object.pushable_pullable", "movable_object.debris", "static_object.bicycle_rack",
+)
+
+
+def detection_class(category: str) -> str:
+    """The class of an annotation of nuScenes ``category``: its detection class (the devkit's mapping,
+    :data:`CATEGORY_TO_DETECTION`), or :data:`IGNORE_CLASS` for every other category."""
+    return CATEGORY_TO_DETECTION.get(category, IGNORE_CLASS)
+
 
 class Segment(IntEnum):
     """Per-point segment label (docs/design.md section 3)."""

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Final, Sequence
 import numpy as np
 
 from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayInt
-from nusc_flowgt.constants import CATEGORY_TO_DETECTION, LIDAR_CHANNEL
+from nusc_flowgt.constants import LIDAR_CHANNEL, detection_class
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import inv_transform, matmul, transform_from_pose
 from nusc_flowgt.gt import Track
@@ -64,7 +64,7 @@ class SamplePlan:
         window: ``(S,)`` int64 chain indices of the window's sweeps, ``window[k]`` is k sweeps back
             (``S <= nsweeps``; shorter at a scene's start, never padded or duplicated).
         prev_token, next_token: neighbouring sample tokens (``""`` at the scene's ends).
-        ann_tokens: ``A`` sample_annotation tokens of detection-class annotations, table order.
+        ann_tokens: ``A`` sample_annotation tokens of the sample's annotations (every category), table order.
         ann_instance: ``(A,)`` int64 indices into the scene's instance list.
         attribute: ``A`` attribute names (``""`` where none; the first attribute if several).
         visibility: ``A`` visibility levels (e.g. ``"v80-100"``, ``""`` where none).
@@ -122,8 +122,11 @@ class ScenePlan:
         sweep_is_key_frame: ``(C,)`` bool.
         global_T_lidar: ``(C, 4, 4)`` float64 ``global_T_ego @ ego_T_lidar`` of each sweep, each with
             its own ego pose.
-        instance_tokens: ``I`` instance tokens of detection-class instances, in first-seen order.
-        instance_class: ``I`` detection class names.
+        instance_tokens: ``I`` instance tokens of the annotated instances (every category), in
+            first-seen order.
+        instance_class: ``I`` detection class names, ``"ignore"`` for a category without one
+            (:func:`nusc_flowgt.constants.detection_class`).
+        instance_category: ``I`` full nuScenes category names (e.g. ``"vehicle.emergency.police"``).
         tracks: ``I`` :class:`nusc_flowgt.gt.Track` (all keyframe annotations of the instance in
             the scene, global frame, ascending time).
         samples: the keyframe samples in time order.
@@ -141,6 +144,7 @@ class ScenePlan:
     global_T_lidar: NDArrayF64
     instance_tokens: list[str]
     instance_class: list[str]
+    instance_category: list[str]
     tracks: list[Track]
     samples: list[SamplePlan] = field(default_factory=list)
 
@@ -284,28 +288,25 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
         tok = rec["next"]
     sample_times = np.array([s["timestamp"] for s in samples_rec], dtype=np.int64)
 
-    # Detection-class annotations per sample, and instance tracks.
+    # Annotations per sample (every category: objects without a detection class get ``ignore``),
+    # and instance tracks.
     inst_index: dict[str, int] = {}
     inst_class: list[str] = []
+    inst_category: list[str] = []
     inst_anns: list[list[dict]] = []
     per_sample_anns: list[list[tuple[dict, int]]] = []
-    det_of: dict[str, str | None] = {}                        # instance token -> detection class
     for rec in samples_rec:
         anns = []
         for ann_tok in rec["anns"]:
             ann = nusc.get("sample_annotation", ann_tok)
-            det = det_of.get(ann["instance_token"], "")
-            if det == "":
-                inst = nusc.get("instance", ann["instance_token"])
-                det = det_of[ann["instance_token"]] = CATEGORY_TO_DETECTION.get(
-                    nusc.get("category", inst["category_token"])["name"])
-            if det is None:
-                continue
             idx = inst_index.get(ann["instance_token"])
             if idx is None:
+                inst = nusc.get("instance", ann["instance_token"])
+                category = nusc.get("category", inst["category_token"])["name"]
                 idx = len(inst_class)
                 inst_index[ann["instance_token"]] = idx
-                inst_class.append(det)
+                inst_class.append(detection_class(category))
+                inst_category.append(category)
                 inst_anns.append([])
             inst_anns[idx].append(ann)
             anns.append((ann, idx))
@@ -373,7 +374,8 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
         sweep_times=times,
         sweep_is_key_frame=np.array([bool(sd["is_key_frame"]) for sd in chain], dtype=bool),
         global_T_lidar=matmul(global_T_ego, ego_T_lidar),
-        instance_tokens=list(inst_index), instance_class=inst_class, tracks=tracks, samples=samples,
+        instance_tokens=list(inst_index), instance_class=inst_class,
+        instance_category=inst_category, tracks=tracks, samples=samples,
     )
 
 

@@ -33,7 +33,8 @@ class Sample:
         flow: ``(N, 3)`` float32 rectification offset ``R @ p - p`` in W (0 for background).
         flow_valid: ``(N,)`` bool, False where the point's true motion cannot be known.
         instance_tokens: ``M`` nuScenes instance tokens.
-        instance_class: ``M`` detection class names.
+        instance_class: ``M`` detection class names, ``"ignore"`` for an object whose category has
+            none (:data:`nusc_flowgt.constants.IGNORE_CLASS`: it has flow GT, detection skips it).
         instance_dynamic: ``(M,)`` bool, box center moved more than the threshold over the window.
         instance_annotated: ``(M,)`` bool, annotated at this keyframe (a detection target). False for
             instances seen only at an earlier keyframe, kept so their points are marked invalid.
@@ -47,6 +48,8 @@ class Sample:
         num_lidar_pts: ``(M,)`` int32 from the annotation (0 for not-annotated instances).
         attribute: ``M`` attribute names (``""`` where none).
         pasted: ``(M,)`` bool, True for objects added by GT sampling.
+        instance_category: ``M`` full nuScenes category names (e.g. ``"vehicle.emergency.ambulance"``;
+            ``""`` where unknown). Left empty at construction, it is filled with ``""``.
     """
 
     token: str
@@ -73,6 +76,7 @@ class Sample:
     num_lidar_pts: NDArrayInt
     attribute: list[str]
     pasted: NDArrayBool = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    instance_category: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         n = self.points.shape[0]
@@ -87,6 +91,8 @@ class Sample:
             raise ValueError(f"flow must be ({n}, 3), got {self.flow.shape}")
         if self.pasted.shape == (0,) and m:
             self.pasted = np.zeros(m, dtype=bool)
+        if not self.instance_category and m:
+            self.instance_category = [""] * m
         for name in ("instance_dynamic", "instance_annotated", "num_lidar_pts", "pasted"):
             arr = getattr(self, name)
             if arr.shape != (m,):
@@ -100,8 +106,8 @@ class Sample:
             raise ValueError(f"boxes must be ({m}, 7) and boxes_sweep ({m}, {k}, 7)")
         if self.velocity.shape != (m, 3):
             raise ValueError(f"velocity must be ({m}, 3), got {self.velocity.shape}")
-        if not (len(self.instance_class) == len(self.attribute) == m):
-            raise ValueError("instance_class and attribute must have one entry per instance")
+        if not (len(self.instance_class) == len(self.attribute) == len(self.instance_category) == m):
+            raise ValueError("instance_class, instance_category and attribute must have one entry per instance")
 
     @property
     def nsweeps(self) -> int:
