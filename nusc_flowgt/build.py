@@ -105,7 +105,7 @@ class BuildConfig:
 
 
 class Manifest(dict):  # type: ignore[type-arg]
-    """The build's ``manifest.json`` as a dict (keys in ``data_schema/v2/manifest.json``)."""
+    """The build's ``manifest.json`` as a dict (keys in ``data_schema/v3/manifest.json``)."""
 
     @property
     def counts(self) -> dict[str, int]:
@@ -231,7 +231,7 @@ def preflight(dataroot: Path, plans: Sequence[ScenePlan], progress: ProgressFn |
 
 @dataclass
 class SampleArrays:
-    """One sample's rows as the shard stores them (see ``data_schema/v2/shard.json``)."""
+    """One sample's rows as the shard stores them (see ``data_schema/v3/shard.json``)."""
 
     points: dict[str, np.ndarray]
     instances: dict[str, np.ndarray]
@@ -421,7 +421,10 @@ def _read_json(path: Path) -> Any:
 
 
 def _identity(config: BuildConfig, version: str, splits: Sequence[str]) -> dict[str, Any]:
-    return {"config": config.to_dict(), "dataset_version": version, "splits": list(splits)}
+    """What makes two builds the same: config, dataset version, splits, and the schema version they
+    write (a build of an older schema holds other instances and columns: it is never resumed)."""
+    return {"config": config.to_dict(), "dataset_version": version, "splits": list(splits),
+            "schema_version": SCHEMA_VERSION}
 
 
 def _check_out(out: Path, ident: dict[str, Any], overwrite: bool = False) -> bool:
@@ -440,7 +443,7 @@ def _check_out(out: Path, ident: dict[str, Any], overwrite: bool = False) -> boo
         found = state
     elif manifest is not None:
         found = {"config": manifest.get("config"), "dataset_version": manifest.get("dataset", {}).get("version"),
-                 "splits": manifest.get("splits")}
+                 "splits": manifest.get("splits"), "schema_version": manifest.get("schema_version")}
     if found is None:
         if (out / PARTIAL_DIR).is_dir():
             return False  # killed before its state was written: nothing of it can be reused, nothing conflicts
@@ -471,7 +474,8 @@ def identity_diff(there: dict[str, Any], now: dict[str, Any]) -> list[str]:
     ``"name: value there, value now"`` per setting; config settings by their dotted name in
     :meth:`BuildConfig.to_dict` (``nsweeps``, ``gt.box_margin``, ``codec.uncompressed``)."""
     out = _dict_diff(there.get("config"), now.get("config"), "")
-    for key, name in (("dataset_version", "dataset version"), ("splits", "splits")):
+    for key, name in (("dataset_version", "dataset version"), ("splits", "splits"),
+                      ("schema_version", "schema version")):
         if there.get(key) != now.get(key):
             out.append(f"{name}: {there.get(key)!r} there, {now.get(key)!r} now")
     return out
@@ -553,6 +557,7 @@ def _infos_rows(plan: ScenePlan, shard_rel: str, index: dict[str, Any], skip: se
             "annotation_tokens": list(sample.ann_tokens) + [""] * v,
             "instance_annotated": [True] * a + [False] * v,
             "gt_names": [plan.instance_class[i] for i in inst],
+            "category": [plan.instance_category[i] for i in inst],
             "gt_boxes": index["boxes"][i0:i0 + m].tolist(),
             "gt_velocity": vel.tolist(),
             "num_lidar_pts": sample.num_lidar_pts.tolist() + [0] * v,

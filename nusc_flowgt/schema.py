@@ -1,4 +1,4 @@
-"""The versioned description of a build (``data_schema/v2/*.json``) and the build validator.
+"""The versioned description of a build (``data_schema/v3/*.json``) and the build validator.
 
 The JSON files under ``data_schema/v<SCHEMA_VERSION>/`` (installed as the package
 ``nusc_flowgt.data_schema``, read with :mod:`importlib.resources`) are the one home of every column and
@@ -23,7 +23,7 @@ import pyarrow as pa
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
-SCHEMA_VERSION = "2"
+SCHEMA_VERSION = "3"
 MANIFEST_NAME = "manifest.json"
 SHARD_FORMAT = "flowgt-shard"
 BUILD_FORMAT = "flowgt-build"
@@ -49,7 +49,7 @@ def schema_dir() -> Traversable:
 
 @functools.lru_cache(maxsize=None)
 def load_schema(name: str) -> dict[str, Any]:
-    """The parsed ``data_schema/v2/<name>.json`` (``infos``, ``shard``, ``manifest`` or ``gtdb``)."""
+    """The parsed ``data_schema/v3/<name>.json`` (``infos``, ``shard``, ``manifest`` or ``gtdb``)."""
     path = schema_dir() / f"{name}.json"
     if not path.is_file():
         raise RuntimeError(f"{path} is missing: the nusc_flowgt installation is incomplete; reinstall the package")
@@ -203,6 +203,27 @@ def _check_parquet(path: Path, entry: dict[str, Any]) -> tuple[list[str], Any]:
     return problems, table
 
 
+def _check_classes(table: Any, rel: str) -> list[str]:
+    """The per-instance ``gt_names`` and ``category`` of an infos table: one of each per instance, and each
+    class the detection class of its category, ``ignore`` where it has none (at most one problem per kind)."""
+    from nusc_flowgt.constants import detection_class
+
+    problems: list[str] = []
+    rows = table.select(["token", "instance_count", "gt_names", "category"]).to_pylist()
+    short = next((r for r in rows if not len(r["gt_names"]) == len(r["category"]) == r["instance_count"]), None)
+    if short is not None:
+        problems.append(f"{rel}: sample {short['token']} has {short['instance_count']} instances but "
+                        f"{len(short['gt_names'])} gt_names and {len(short['category'])} categories")
+    for r in rows:
+        bad = [(c, n) for c, n in zip(r["category"], r["gt_names"]) if detection_class(c) != n]
+        if bad:
+            c, n = bad[0]
+            problems.append(f"{rel}: sample {r['token']}: an instance of category {c!r} has class {n!r}, "
+                            f"expected {detection_class(c)!r}")
+            break
+    return problems
+
+
 def _check_shard(out: Path, entry: dict[str, Any], nsweeps: int, rows: list[dict[str, Any]]) -> list[str]:
     import zarr
     import zarr.storage
@@ -288,7 +309,8 @@ def validate_build(out: Path | str, *, deep: bool = True,
         problems.append(f"{MANIFEST_NAME}: format is {manifest.get('format')!r}, expected {BUILD_FORMAT!r}")
     if manifest.get("schema_version") != SCHEMA_VERSION:
         problems.append(f"{MANIFEST_NAME}: schema_version {manifest.get('schema_version')!r}, "
-                        f"this software reads {SCHEMA_VERSION!r}")
+                        f"this software reads {SCHEMA_VERSION!r}: rebuild it with `flowgt build-infos ... "
+                        f"--out {out} --overwrite`")
     if problems:
         return problems
     config = manifest["config"]
@@ -323,6 +345,7 @@ def validate_build(out: Path | str, *, deep: bool = True,
         if table is None or pq_problems:
             continue
         n_rows += table.num_rows
+        problems += _check_classes(table, entry["path"])
         cols = table.select(["token", "split", "shard", "shard_sample_index", "point_offset", "point_count",
                              "instance_offset", "instance_count"]).to_pylist()
         for row in cols:
