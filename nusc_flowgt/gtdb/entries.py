@@ -32,8 +32,8 @@ from nusc_flowgt.sample import Sample
 class EntryBatch:
     """Entries of one or more samples: ``E`` entries, ``P`` points, ``K`` sweeps of the build.
 
-    Per entry (``E`` rows): ``sample_token``, ``scene``, ``instance_token``, ``class_name``,
-    ``attribute`` (``E`` str arrays); ``instance_index`` ``(E,)`` int32 (index in the source sample);
+    Per entry (``E`` rows): ``sample_token``, ``scene``, ``instance_token``, ``class_name`` (a detection
+    class, never ``ignore``), ``category`` (the nuScenes category), ``attribute`` (``E`` str arrays); ``instance_index`` ``(E,)`` int32 (index in the source sample);
     ``num_lidar_pts`` ``(E,)`` int32; ``dynamic`` ``(E,)`` bool; ``displacement`` ``(E,)`` float32 m;
     ``box`` ``(E, 7)`` float64 keyframe box in the source W; ``box_rel`` ``(E, K, 4)`` float64
     ``dx, dy, dz, dyaw`` of the box at each sweep in the keyframe box frame (NaN where none);
@@ -50,6 +50,7 @@ class EntryBatch:
     scene: np.ndarray
     instance_token: np.ndarray
     class_name: np.ndarray
+    category: np.ndarray
     attribute: np.ndarray
     instance_index: NDArrayInt
     num_lidar_pts: NDArrayInt
@@ -69,7 +70,7 @@ class EntryBatch:
     flow: NDArrayF32
     flow_valid: NDArrayBool
 
-    ENTRY_FIELDS = ("sample_token", "scene", "instance_token", "class_name", "attribute",
+    ENTRY_FIELDS = ("sample_token", "scene", "instance_token", "class_name", "category", "attribute",
                     "instance_index", "num_lidar_pts", "dynamic", "displacement", "box", "box_rel",
                     "box_source", "motion", "motion_valid", "velocity", "num_points_sweep")
     POINT_FIELDS = ("xyz", "intensity", "time_lag", "sweep_index", "flow", "flow_valid")
@@ -96,7 +97,7 @@ def empty_batch(nsweeps: int) -> EntryBatch:
     k = nsweeps
     s = np.zeros(0, dtype="<U1")
     return EntryBatch(
-        sample_token=s, scene=s, instance_token=s, class_name=s, attribute=s,
+        sample_token=s, scene=s, instance_token=s, class_name=s, category=s, attribute=s,
         instance_index=np.zeros(0, np.int32), num_lidar_pts=np.zeros(0, np.int32),
         dynamic=np.zeros(0, bool), displacement=np.zeros(0, np.float32),
         box=np.zeros((0, 7)), box_rel=np.zeros((0, k, 4)), box_source=np.zeros((0, k), np.uint8),
@@ -110,7 +111,8 @@ def empty_batch(nsweeps: int) -> EntryBatch:
 def extract_entries(sample: Sample, min_points: int = 5) -> EntryBatch:
     """The GT-database entries of one sample.
 
-    One entry per instance that is annotated at the keyframe, has a detection class, a finite
+    One entry per instance that is annotated at the keyframe, has a detection class (class ``ignore``
+    objects are never pasted: they are no detection target), a finite
     keyframe box, was not itself pasted, and has at least ``min_points`` points over all sweeps.
     Entries keep the sample's instance order; points keep the sample's order inside each sweep.
 
@@ -177,7 +179,7 @@ def extract_entries(sample: Sample, min_points: int = 5) -> EntryBatch:
         sample_token=np.array([sample.token] * ids.size, dtype=np.str_),
         scene=np.array([sample.scene] * ids.size, dtype=np.str_),
         instance_token=strs(sample.instance_tokens), class_name=strs(sample.instance_class),
-        attribute=strs(sample.attribute),
+        category=strs(sample.instance_category), attribute=strs(sample.attribute),
         instance_index=ids.astype(np.int32),
         num_lidar_pts=np.asarray(sample.num_lidar_pts, dtype=np.int32)[ids],
         dynamic=np.asarray(sample.instance_dynamic, dtype=bool)[ids],

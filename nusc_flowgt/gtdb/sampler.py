@@ -247,6 +247,7 @@ class SequenceGTSampler:
             velocity=np.concatenate([sample.velocity, velocity]).astype(np.float32, copy=False),
             num_lidar_pts=np.concatenate([sample.num_lidar_pts, e.num_lidar_pts]).astype(np.int32, copy=False),
             attribute=list(sample.attribute) + [str(x) for x in e.attribute],
+            instance_category=list(sample.instance_category) + [str(x) for x in e.category],
             pasted=np.concatenate([pasted_flag, np.ones(j, bool)]),
         )
 

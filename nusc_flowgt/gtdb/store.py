@@ -1,6 +1,6 @@
 """The GT database on disk (``OUT/gtdb/``): writing it, reading it (:class:`GTDatabase`), validating it.
 
-Layout (described column by column in ``data_schema/v2/gtdb.json``):
+Layout (described column by column in ``data_schema/v3/gtdb.json``):
 
 * ``gtdb/index.parquet`` - one row per entry (sample x instance), see :class:`EntryBatch`;
 * ``gtdb/points.zarr.zip`` - a Zarr v3 group with one array per point field (``xyz``, ``intensity``,
@@ -52,12 +52,12 @@ FLOW_CHECK_TOL_M = 1e-3
 # ---------------------------------------------------------------- schema
 
 def gtdb_columns() -> list[dict[str, Any]]:
-    """Column specs of ``index.parquet`` (``data_schema/v2/gtdb.json``)."""
+    """Column specs of ``index.parquet`` (``data_schema/v3/gtdb.json``)."""
     return list(load_schema("gtdb")["columns"])
 
 
 def gtdb_arrays() -> list[dict[str, Any]]:
-    """Array specs of ``points.zarr.zip`` (``data_schema/v2/gtdb.json``)."""
+    """Array specs of ``points.zarr.zip`` (``data_schema/v3/gtdb.json``)."""
     return list(load_schema("gtdb")["arrays"])
 
 
@@ -380,7 +380,7 @@ class EntryPoints(NamedTuple):
     flow_valid: np.ndarray   #: (n,) bool
 
 
-_STR_FIELDS = ("sample_token", "scene", "instance_token", "class_name", "attribute")
+_STR_FIELDS = ("sample_token", "scene", "instance_token", "class_name", "category", "attribute")
 
 
 class GTDatabase:
@@ -525,7 +525,7 @@ class GTDatabase:
 # ---------------------------------------------------------------- validation
 
 def validate_gtdb(out: Path | str) -> list[str]:
-    """Check ``OUT/gtdb`` against ``data_schema/v2/gtdb.json``, its manifest's checksums and counts,
+    """Check ``OUT/gtdb`` against ``data_schema/v3/gtdb.json``, its manifest's checksums and counts,
     and its own consistency (offsets, per-sweep counts, ``flow == motion @ p - p``, memory-mapped
     reads equal zarr's).
 
