@@ -16,13 +16,29 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset, Sampler
 
-from nusc_flowgt.constants import DETECTION_CLASSES
+from nusc_flowgt.constants import DETECTION_CLASSES, IGNORE_CLASS
 from nusc_flowgt.sample import Sample
 
 from flowdet.augment import GTSampler, augment_sample
 from flowdet.config import DataConfig
 
 CLASS_INDEX: dict[str, int] = {name: i for i, name in enumerate(DETECTION_CLASSES)}
+#: ``Batch.inst_class`` of an instance that is no detection target (class ``ignore``): it gets no
+#: heatmap target, its points keep their flow GT.
+NO_CLASS: int = -1
+
+
+def class_indices(names: Sequence[str]) -> np.ndarray:
+    """``(M,)`` int64 index of each class name into ``DETECTION_CLASSES``, :data:`NO_CLASS` for ``ignore``.
+
+    Raises:
+        ValueError: a name that is neither a detection class nor ``ignore``.
+    """
+    try:
+        return np.array([NO_CLASS if c == IGNORE_CLASS else CLASS_INDEX[c] for c in names], dtype=np.int64)
+    except KeyError as err:
+        raise ValueError(f"unknown class {err.args[0]!r}: expected one of {list(DETECTION_CLASSES)} "
+                         f"or {IGNORE_CLASS!r}") from None
 
 
 class SampleSource(Protocol):
@@ -183,7 +199,8 @@ class Batch:
         flow: ``(P, 3)`` float32 GT rectification offset in W.
         flow_valid: ``(P,)`` bool.
         inst_batch: ``(M,)`` int64 sample of each instance.
-        inst_class: ``(M,)`` int64 index into ``DETECTION_CLASSES`` (-1 for other names).
+        inst_class: ``(M,)`` int64 index into ``DETECTION_CLASSES``, :data:`NO_CLASS` (-1) for ``ignore``
+            instances (no detection target; their points keep flow GT and count in the flow losses).
         inst_annotated: ``(M,)`` bool, detection targets.
         inst_dynamic: ``(M,)`` bool.
         motions: ``(M, K, 4, 4)`` float32 rectification transforms in W.
@@ -259,8 +276,7 @@ def collate(samples: Sequence[Sample]) -> Batch:
         flow=cat([s.flow for s in samples], np.float32),
         flow_valid=cat([s.flow_valid for s in samples], np.bool_),
         inst_batch=cat([np.full(len(s.instance_tokens), b) for b, s in enumerate(samples)], np.int64),
-        inst_class=cat([np.array([CLASS_INDEX.get(c, -1) for c in s.instance_class], dtype=np.int64)
-                        for s in samples], np.int64),
+        inst_class=cat([class_indices(s.instance_class) for s in samples], np.int64),
         inst_annotated=cat([s.instance_annotated for s in samples], np.bool_),
         inst_dynamic=cat([s.instance_dynamic for s in samples], np.bool_),
         motions=cat(motions, np.float32).reshape(-1, k, 4, 4),

@@ -119,11 +119,20 @@ def in_range_mask(cfg: FlowDetConfig, points: np.ndarray) -> np.ndarray:
 
 
 def gt_boxes_for_eval(cfg: FlowDetConfig, sample: Sample) -> tuple[np.ndarray, list[str]]:
-    """The sample's GT boxes scored by the IoU AP: annotated, with >= 1 LiDAR point, center in the BEV range."""
+    """The sample's GT boxes scored by the IoU AP: of a detection class (not ``ignore``), annotated, with
+    >= 1 LiDAR point, center in the BEV range.
+
+    The devkit's DetectionEval reads its own GT from the dataroot and keeps only annotations whose
+    category maps to a detection class, so both detection metrics leave ``ignore`` objects out.
+
+    Returns:
+        ``(G, 7)`` float64 boxes ``x, y, z, w, l, h, yaw`` in the sample's W, and their ``G`` class names.
+    """
     r = cfg.grid.point_range
     b = sample.boxes
-    keep = (sample.instance_annotated & (sample.num_lidar_pts > 0) & (b[:, 0] >= r[0]) & (b[:, 0] < r[3])
-            & (b[:, 1] >= r[1]) & (b[:, 1] < r[4]))
+    detection = np.array([c in DETECTION_CLASSES for c in sample.instance_class], dtype=bool)
+    keep = (detection & sample.instance_annotated & (sample.num_lidar_pts > 0) & (b[:, 0] >= r[0])
+            & (b[:, 0] < r[3]) & (b[:, 1] >= r[1]) & (b[:, 1] < r[4]))
     return b[keep], [sample.instance_class[i] for i in np.flatnonzero(keep)]
 
 

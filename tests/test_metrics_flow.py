@@ -186,7 +186,7 @@ def test_point_class_group() -> None:
 
 
 def test_class_groups_cover_the_detection_classes() -> None:
-    assert set(CLASS_GROUP_OF) == set(DETECTION_CLASSES)
+    assert set(CLASS_GROUP_OF) == set(DETECTION_CLASSES) | {"ignore"}
     assert CLASS_GROUP_OF["bus"] is ClassGroup.OTHER_VEHICLES
     assert CLASS_GROUP_OF["motorcycle"] is ClassGroup.WHEELED_VRU
 

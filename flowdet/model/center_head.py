@@ -97,9 +97,10 @@ def build_center_targets(boxes: Tensor, velocity: Tensor, classes: Tensor, batch
     Args:
         boxes: ``(M, 7)`` keyframe boxes ``x, y, z, w, l, h, yaw`` in W.
         velocity: ``(M, 3)`` m/s in W (NaN unknown).
-        classes: ``(M,)`` int64 class index (``DETECTION_CLASSES`` order, -1 none).
+        classes: ``(M,)`` int64 class index (``DETECTION_CLASSES`` order; -1 for ``ignore`` instances,
+            which get no target: no heatmap peak, no box regression).
         batch: ``(M,)`` int64 sample.
-        valid: ``(M,)`` bool, detection targets (annotated).
+        valid: ``(M,)`` bool, annotated at the keyframe (a detection target where ``classes >= 0``).
         grid: the head's grid.
         groups: class indices of each group.
     """
@@ -107,6 +108,7 @@ def build_center_targets(boxes: Tensor, velocity: Tensor, classes: Tensor, batch
     cu = (boxes[:, 0] - grid.x_min) / grid.dx
     cv = (boxes[:, 1] - grid.y_min) / grid.dy
     inside = (cu >= 0) & (cu < grid.nx) & (cv >= 0) & (cv < grid.ny)
+    valid = valid & (classes >= 0)                                  # class ``ignore``: no target
     out = []
     h, w = grid.ny, grid.nx
     for cls_ids in groups:

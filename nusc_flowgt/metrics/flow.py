@@ -74,7 +74,7 @@ from typing import Any, Final
 import numpy as np
 
 from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayFloat, NDArrayInt
-from nusc_flowgt.constants import DETECTION_CLASSES, Segment
+from nusc_flowgt.constants import DETECTION_CLASSES, IGNORE_CLASS, Segment
 
 #: Default ``eps`` of ``rel = epe / (||o_gt|| + eps)``, metres (HPLFlowNet's value).
 REL_EPS: Final[float] = 1e-4
@@ -115,7 +115,11 @@ class ClassGroup(IntEnum):
     """Class groups of the bucket-normalized EPE (Khatri et al.'s Argoverse 2 meta-categories).
 
     ``IGNORED`` points (barrier, traffic cone: Khatri ignore cones, barrels and signs) are left
-    out of the bucketed metric; they still count in every other metric.
+    out of the bucketed metric; they still count in every other metric. ``NO_DETECTION_CLASS``
+    holds the points of objects of class ``ignore`` (no detection class: emergency vehicles,
+    strollers, wheelchairs, animals, debris, bicycle racks...): their own row of the bucketed table,
+    left out of its means over groups (:data:`MEAN_GROUPS`) so the headline numbers keep Khatri's
+    five meta-categories.
     """
 
     IGNORED = -1
@@ -124,13 +128,16 @@ class ClassGroup(IntEnum):
     OTHER_VEHICLES = 2
     PEDESTRIAN = 3
     WHEELED_VRU = 4
+    NO_DETECTION_CLASS = 5
 
 
 #: The groups reported by the bucketed metric, in table order.
 REPORTED_GROUPS: Final[tuple[ClassGroup, ...]] = (
     ClassGroup.BACKGROUND, ClassGroup.CAR, ClassGroup.OTHER_VEHICLES,
-    ClassGroup.PEDESTRIAN, ClassGroup.WHEELED_VRU,
+    ClassGroup.PEDESTRIAN, ClassGroup.WHEELED_VRU, ClassGroup.NO_DETECTION_CLASS,
 )
+#: The groups the bucketed metric's means over groups average (Khatri et al.'s meta-categories).
+MEAN_GROUPS: Final[tuple[ClassGroup, ...]] = REPORTED_GROUPS[:-1]
 
 #: nuScenes detection class -> class group.
 CLASS_GROUP_OF: Final[Mapping[str, ClassGroup]] = MappingProxyType({
@@ -144,6 +151,7 @@ CLASS_GROUP_OF: Final[Mapping[str, ClassGroup]] = MappingProxyType({
     "motorcycle": ClassGroup.WHEELED_VRU,
     "barrier": ClassGroup.IGNORED,
     "traffic_cone": ClassGroup.IGNORED,
+    IGNORE_CLASS: ClassGroup.NO_DETECTION_CLASS,
 })
 
 
@@ -221,7 +229,7 @@ def point_class_group(instance: NDArrayInt, instance_class: Sequence[str]) -> ND
 
     Args:
         instance: ``(N,)`` instance index per point, -1 for background (``Sample.instance``).
-        instance_class: ``M`` detection class names (``Sample.instance_class``).
+        instance_class: ``M`` class names (``Sample.instance_class``: a detection class or ``ignore``).
 
     Returns:
         ``(N,)`` int8 :class:`ClassGroup` codes; background points get ``BACKGROUND``.
@@ -230,7 +238,8 @@ def point_class_group(instance: NDArrayInt, instance_class: Sequence[str]) -> ND
         table = np.array([int(CLASS_GROUP_OF[c]) for c in instance_class] + [int(ClassGroup.BACKGROUND)],
                          dtype=np.int8)
     except KeyError as err:
-        raise ValueError(f"unknown detection class {err.args[0]!r}; expected one of {DETECTION_CLASSES}") from None
+        raise ValueError(f"unknown detection class {err.args[0]!r}; expected one of {DETECTION_CLASSES} "
+                         f"or {IGNORE_CLASS!r}") from None
     idx = np.asarray(instance, dtype=np.int64)
     if idx.size and (idx.max(initial=-1) >= len(instance_class) or idx.min(initial=0) < -1):
         raise ValueError(f"instance indices must lie in [-1, {len(instance_class)}), got "
@@ -277,8 +286,8 @@ class BucketedEPE:
             the GT displacement sums to 0, e.g. a static bucket of background).
         static_epe: ``(G,)`` ``mean_epe[:, 0]``.
         dynamic_norm_epe: ``(G,)`` NaN-mean of ``normalized_epe[:, 1:]`` (NaN if no dynamic cell).
-        mean_static_epe: NaN-mean of ``static_epe`` over groups.
-        mean_dynamic_norm_epe: NaN-mean of ``dynamic_norm_epe`` over groups.
+        mean_static_epe: NaN-mean of ``static_epe`` over the groups of :data:`MEAN_GROUPS`.
+        mean_dynamic_norm_epe: NaN-mean of ``dynamic_norm_epe`` over the groups of :data:`MEAN_GROUPS`.
         reference_lag: None when each point's ``epe`` and ``||o_gt||`` span its own time lag; a
             lag in seconds when both were scaled to it (``mean_epe`` is then in metres per that lag).
     """
@@ -694,12 +703,14 @@ class FlowAccumulator:
         has = np.isfinite(dyn)
         ndyn = has.sum(axis=1)
         dynamic = np.where(ndyn > 0, np.where(has, dyn, 0.0).sum(axis=1) / np.maximum(ndyn, 1), np.nan)
+        in_mean = [REPORTED_GROUPS.index(g) for g in MEAN_GROUPS]
         return BucketedEPE(edges=np.asarray(self.speed_bucket_edges, dtype=np.float64),
                            groups=tuple(g.name for g in REPORTED_GROUPS), count=cnt.astype(np.int64),
                            mean_epe=mean_epe, mean_speed=mean_speed, normalized_epe=norm,
                            static_epe=static, dynamic_norm_epe=dynamic,
-                           mean_static_epe=_mean_of_finite(list(static)),
-                           mean_dynamic_norm_epe=_mean_of_finite(list(dynamic)), reference_lag=reference_lag)
+                           mean_static_epe=_mean_of_finite(list(static[in_mean])),
+                           mean_dynamic_norm_epe=_mean_of_finite(list(dynamic[in_mean])),
+                           reference_lag=reference_lag)
 
 
 def _point_set_metrics(s: NDArrayF64) -> PointSetMetrics:
