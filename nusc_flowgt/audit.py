@@ -11,15 +11,17 @@ LiDAR point (``data_schema/synthetic_truth.md``), so the GT can be scored point 
   in place of the interpolated boxes, applied to the same stored float32 point.
 * **Error** of a point: ``||o_gt - o_true||`` (metres), over points whose GT is ``flow_valid``
   (what training and the metrics use). Points the GT marks invalid are counted, not scored.
-* **True instance**: the point's truth object if it has a detection class, else none; the GT
-  instance is right when it is that object (matched through the instance token), or none for none.
-* **True segment**: 0 for ground, static structures and objects outside the 10 detection classes;
-  else 2 if the object's true center moves more than the build's ``dynamic_threshold`` between the
-  oldest sweep of the window and the keyframe, else 1 (the GT definition on the exact poses).
+* **True instance**: the point's truth object (of any category), none for ground and structures; the
+  GT instance is right when it is that object (matched through the instance token), or none for none.
+* **True segment**: 0 for ground and static structures; for an object (whatever its category: one
+  without a detection class has class ``ignore`` and flow GT like the others) 2 if its true center
+  moves more than the build's ``dynamic_threshold`` between the oldest sweep of the window and the
+  keyframe, else 1 (the GT definition on the exact poses).
 
 Points are grouped by
 
-* **class**: the truth object's detection class, ``other`` (a category outside the 10 classes),
+* **class** (:data:`CLASS_NAMES`): the truth object's detection class; for an object without one
+  its category, as ``ignore (<category>)`` (``ignore`` alone for a category outside nuScenes v1.0);
   or ``background`` (ground and static structures);
 * **motion** (:class:`Motion`) of the object over the keyframe interval(s) the window spans (from the
   keyframe at or before the window's oldest sweep to the sample's keyframe), from the exact speeds
@@ -32,8 +34,8 @@ Points are grouped by
   is not among the sample's instances: never annotated near the window, so the GT calls it
   background). This is what the appear / disappear policy costs.
 
-**Foreground precision / recall** (membership alone, flows aside): a point is truly foreground when its
-truth object has a detection class, and GT foreground when the build gives it an instance. Per class,
+**Foreground precision / recall** (membership alone, flows aside): a point is truly foreground when it
+hit an object (any category), and GT foreground when the build gives it an instance. Per class,
 precision is the share of the GT foreground points of that class's instances that are truly
 foreground (any object: which object is the instance score), recall the share of the truly foreground
 points of that class that the GT calls foreground. Both come from one matrix of point counts, GT class
@@ -65,7 +67,7 @@ import numpy as np
 import numpy.typing as npt
 
 from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayInt
-from nusc_flowgt.constants import DETECTION_CLASSES, Segment
+from nusc_flowgt.constants import DETECTION_CLASSES, IGNORE_CATEGORIES, IGNORE_CLASS, Segment, detection_class
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import inv_transform, transform_from_pose
 from nusc_flowgt.sample import Sample
@@ -87,10 +89,25 @@ _N_DECADES: Final[int] = int(round(math.log10(HIST_MAX_M / HIST_MIN_M)))
 #: Bin 0 holds errors below HIST_MIN_M; bin b >= 1 holds [MIN * 10^((b-1)/bpd), MIN * 10^(b/bpd)).
 N_HIST_BINS: Final[int] = 1 + _N_DECADES * HIST_BINS_PER_DECADE
 
-#: Class rows: the 10 detection classes, then ``other`` and ``background``.
-CLASS_NAMES: Final[tuple[str, ...]] = DETECTION_CLASSES + ("other", "background")
-OTHER_CLASS: Final[int] = len(DETECTION_CLASSES)
-BACKGROUND_CLASS: Final[int] = len(DETECTION_CLASSES) + 1
+#: Class rows: the 10 detection classes; the categories without one (class ``ignore``), each as
+#: ``ignore (<category>)``, then ``ignore`` for any other category; then ``background``.
+CLASS_NAMES: Final[tuple[str, ...]] = (DETECTION_CLASSES + tuple(f"{IGNORE_CLASS} ({c})" for c in IGNORE_CATEGORIES)
+                                       + (IGNORE_CLASS, "background"))
+#: Codes of the rows of objects without a detection class (class ``ignore``).
+IGNORE_CODES: Final[tuple[int, ...]] = tuple(range(len(DETECTION_CLASSES), len(CLASS_NAMES) - 1))
+#: Codes of every object row (detection classes and ``ignore``).
+OBJECT_CODES: Final[tuple[int, ...]] = tuple(range(len(CLASS_NAMES) - 1))
+BACKGROUND_CLASS: Final[int] = len(CLASS_NAMES) - 1
+
+
+def class_code(class_name: str, category: str) -> int:
+    """Row of :data:`CLASS_NAMES` of an object of class ``class_name`` (a detection class or ``ignore``)
+    and nuScenes ``category``."""
+    if class_name in DETECTION_CLASSES:
+        return DETECTION_CLASSES.index(class_name)
+    if category in IGNORE_CATEGORIES:
+        return len(DETECTION_CLASSES) + IGNORE_CATEGORIES.index(category)
+    return BACKGROUND_CLASS - 1
 
 
 class Motion(IntEnum):
@@ -139,7 +156,7 @@ class SceneTruth:
         sample_data_token: ``(T,)`` LIDAR_TOP sample_data tokens, time order.
         is_key_frame: ``(T,)`` bool.
         instance_token: ``(M,)`` instance tokens (``""`` never annotated).
-        object_class: ``(M,)`` detection class or ``""``.
+        object_category: ``(M,)`` nuScenes category names.
         global_T_object: ``(T, M, 4, 4)`` float64 exact object poses in the global frame.
         velocity: ``(T, M, 3)`` float64 m/s, global. yaw_rate: ``(T, M)`` float64 rad/s.
         point_offset: ``(T + 1,)`` int64. point_object: ``(P,)`` int16 object hit by each point (-1 none).
@@ -149,7 +166,7 @@ class SceneTruth:
     sample_data_token: NDArrayStr
     is_key_frame: NDArrayBool
     instance_token: NDArrayStr
-    object_class: NDArrayStr
+    object_category: NDArrayStr
     global_T_object: NDArrayF64
     velocity: NDArrayF64
     yaw_rate: NDArrayF64
@@ -174,7 +191,7 @@ class SceneTruth:
             return cls(
                 scene=str(z["scene_name"]), sample_data_token=tokens,
                 is_key_frame=np.asarray(z["is_key_frame"], dtype=bool),
-                instance_token=inst, object_class=np.asarray(z["object_class"]),
+                instance_token=inst, object_category=np.asarray(z["object_category"]),
                 global_T_object=transform_from_pose(center.reshape(-1, 3), rot.reshape(-1, 4)).reshape(t, m, 4, 4),
                 velocity=np.asarray(z["object_velocity"], dtype=np.float64),
                 yaw_rate=np.asarray(z["object_yaw_rate"], dtype=np.float64),
@@ -296,9 +313,8 @@ def sample_truth(sample: Sample, info: Mapping[str, Any], truth: SceneTruth, dyn
         raise FlowGTError(f"sample {sample.token}: {n} points in the build, {obj.shape[0]} in the truth; "
                           "the build does not come from this dataroot")
     m_true = truth.num_objects
-    det_class = np.array([DETECTION_CLASSES.index(c) if c in DETECTION_CLASSES else OTHER_CLASS
-                          for c in truth.object_class.tolist()] + [BACKGROUND_CLASS], dtype=np.int8)
-    is_det = det_class[:m_true] < OTHER_CLASS
+    obj_class = np.array([class_code(detection_class(c), c) for c in truth.object_category.tolist()]
+                         + [BACKGROUND_CLASS], dtype=np.int8)
     fg = obj >= 0
     sweep = sample.sweep_index.astype(np.int64)
 
@@ -320,8 +336,7 @@ def sample_truth(sample: Sample, info: Mapping[str, Any], truth: SceneTruth, dyn
     # true segment
     center = truth.global_T_object[:, :, :3, 3]
     disp = np.linalg.norm(center[rows[0]] - center[oldest], axis=1) if m_true else np.zeros(0)
-    seg_obj = np.where(is_det, np.where(disp > dynamic_threshold, Segment.DYNAMIC_FG, Segment.STATIC_FG),
-                       Segment.BACKGROUND)
+    seg_obj = np.where(disp > dynamic_threshold, Segment.DYNAMIC_FG, Segment.STATIC_FG)
     seg_obj = np.append(seg_obj, Segment.BACKGROUND).astype(np.uint8)
 
     # the sample's instances -> truth objects; policy source of each true object at each sweep
@@ -329,8 +344,7 @@ def sample_truth(sample: Sample, info: Mapping[str, Any], truth: SceneTruth, dyn
     inst_obj = np.array([truth.object_of_token.get(str(tok), -1) for tok in sample.instance_tokens] + [-1],
                         dtype=np.int64)
     gt_obj = inst_obj[np.where(sample.instance >= 0, sample.instance, m)]
-    true_obj = np.where(fg & np.append(is_det, False)[obj], obj, -1)
-    instance_ok = gt_obj == true_obj
+    instance_ok = gt_obj == np.where(fg, obj, -1)
 
     k = sample.box_source.shape[1]
     src_table = np.full((m_true + 1, k), PolicySource.UNLISTED, dtype=np.int8)
@@ -338,10 +352,10 @@ def sample_truth(sample: Sample, info: Mapping[str, Any], truth: SceneTruth, dyn
     src_inst = np.where(sample.instance_annotated[:, None], sample.box_source.astype(np.int8),
                         np.int8(PolicySource.VANISHED))
     src_table[inst_obj[:m][listed]] = src_inst[listed]
-    src_table[~np.append(is_det, False)] = PolicySource.NONE   # other classes and the background row
+    src_table[m_true] = PolicySource.NONE                       # the background row
     idx = np.where(fg, obj, m_true)
     source = src_table[idx, sweep]
-    return PointTruth(obj=obj, flow=flow, class_code=det_class[idx], motion=motion_obj[idx], source=source,
+    return PointTruth(obj=obj, flow=flow, class_code=obj_class[idx], motion=motion_obj[idx], source=source,
                       segment=seg_obj[idx], instance_ok=instance_ok)
 
 
@@ -414,10 +428,10 @@ class AuditAccumulator:
 
 def fg_matrix(sample: Sample, truth: PointTruth) -> NDArrayInt:
     """``(C, C)`` int64 point counts (``C`` = ``len(CLASS_NAMES)``) of one sample: row = the class of the
-    point's GT instance (``background`` for none; ``other`` for an instance outside the 10 classes), column
+    point's GT instance (:func:`class_code` of its class and category; ``background`` for none), column
     = its true class (``truth.class_code``)."""
-    codes = np.array([DETECTION_CLASSES.index(c) if c in DETECTION_CLASSES else OTHER_CLASS
-                      for c in sample.instance_class] + [BACKGROUND_CLASS], dtype=np.int64)
+    codes = np.array([class_code(c, cat) for c, cat in zip(sample.instance_class, sample.instance_category)]
+                     + [BACKGROUND_CLASS], dtype=np.int64)
     m = len(sample.instance_class)
     gt = codes[np.where(sample.instance >= 0, sample.instance, m)]
     key = gt * _N_CLS + truth.class_code.astype(np.int64)
@@ -467,13 +481,13 @@ class GroupStats:
 
 @dataclass(frozen=True)
 class FgStats:
-    """Foreground precision / recall of one class (or all 10), from :attr:`AuditResult.fg_matrix`.
+    """Foreground precision / recall of one class (or of all objects), from :attr:`AuditResult.fg_matrix`.
 
     Attributes:
-        gt_fg: points the GT assigns to instances of the class. true_pos: of those, truly foreground.
-        true_fg: truly foreground points of the class. found: of those, GT foreground.
-        false_ground: GT foreground points (of the class's instances) that are truly ground or static
-            structure (``background``); the rest of ``gt_fg - true_pos`` is ``other``-class objects.
+        gt_fg: points the GT assigns to instances of the class. true_pos: of those, truly foreground
+            (an object of any class). true_fg: truly foreground points of the class. found: of
+            those, GT foreground. false_ground: GT foreground points (of the class's instances) that
+            are truly ground or static structure (``background``): ``gt_fg - true_pos``.
     """
 
     gt_fg: int
@@ -564,32 +578,35 @@ class AuditResult:
         return rows
 
     def foreground(self, classes: Iterable[int] | None = None) -> FgStats:
-        """Foreground precision / recall of the points of the given detection classes (None = all 10)."""
-        det = len(DETECTION_CLASSES)
+        """Foreground precision / recall of the points of the given classes (:data:`CLASS_NAMES` codes;
+        None = every object class, the 10 detection classes and ``ignore``)."""
         sel = np.zeros(_N_CLS, dtype=bool)
-        sel[list(range(det)) if classes is None else [int(c) for c in classes]] = True
+        sel[list(OBJECT_CODES) if classes is None else [int(c) for c in classes]] = True
+        obj = np.zeros(_N_CLS, dtype=bool)
+        obj[list(OBJECT_CODES)] = True
         m = self.fg_matrix
-        return FgStats(gt_fg=int(m[sel].sum()), true_pos=int(m[sel, :det].sum()), true_fg=int(m[:, sel].sum()),
-                       found=int(m[:det][:, sel].sum()), false_ground=int(m[sel, BACKGROUND_CLASS].sum()))
+        return FgStats(gt_fg=int(m[sel].sum()), true_pos=int(m[sel][:, obj].sum()), true_fg=int(m[:, sel].sum()),
+                       found=int(m[obj][:, sel].sum()), false_ground=int(m[sel, BACKGROUND_CLASS].sum()))
 
     def foreground_by_class(self) -> list[tuple[str, FgStats]]:
-        """Rows ``(class, stats)``: each detection class with points (GT or true), then ``all``."""
-        rows = [(name, f) for c, name in enumerate(DETECTION_CLASSES)
-                if (f := self.foreground([c])).gt_fg or f.true_fg]
+        """Rows ``(class, stats)``: each object class with points (GT or true), then ``all``."""
+        rows = [(CLASS_NAMES[c], f) for c in OBJECT_CODES if (f := self.foreground([c])).gt_fg or f.true_fg]
         return rows + [("all", self.foreground())]
 
     def by_source(self) -> list[tuple[str, GroupStats]]:
-        """Rows ``(source, stats)`` over the points of detection-class objects (the policy's cost)."""
-        det = range(len(DETECTION_CLASSES))
-        return [(s.name.lower(), g) for s in PolicySource if (g := self.group(det, sources=[s])).points]
+        """Rows ``(source, stats)`` over the points of objects, any class (the policy's cost)."""
+        return [(s.name.lower(), g) for s in PolicySource if (g := self.group(OBJECT_CODES, sources=[s])).points]
 
     def summary(self) -> dict[str, GroupStats]:
-        """Headline groups: all points, background, objects, moving objects, and per motion type."""
+        """Headline groups: all points, background, objects (the 10 classes; ``ignore``), moving objects,
+        and per motion type (10 classes)."""
         det = range(len(DETECTION_CLASSES))
         moving = (Motion.CONSTANT_VELOCITY, Motion.ACCELERATING, Motion.TURNING)
         out = {"all points": self.group(),
                "background": self.group([BACKGROUND_CLASS]),
                "objects (10 classes)": self.group(det),
+               "objects without a detection class (ignore)": self.group(IGNORE_CODES),
+               "moving ignore objects": self.group(IGNORE_CODES, moving),
                "moving objects": self.group(det, moving),
                "moving, interpolated boxes": self.group(det, moving, [PolicySource.INTERPOLATED]),
                "moving, extrapolated / held boxes": self.group(det, moving,
@@ -635,14 +652,14 @@ class AuditResult:
             return "\n".join(out) + "\n"
         out += ["", "| class | motion " + head, "|---|---" + sep]
         out += [f"| {c} | {m} | " + cells(g) for c, m, g in self.by_class_motion()]
-        out += ["", "Points of detection-class objects by where the GT box of their true object comes from "
+        out += ["", "Points of objects by where the GT box of their true object comes from "
                 "(vanished: not annotated at the keyframe, flow invalid by policy; unlisted: not an instance "
                 "of the sample, so GT background):", "",
                 "| box source " + head, "|---" + sep]
         out += [f"| {s} | " + cells(g) for s, g in self.by_source()]
         out += ["", "Foreground (membership) by class: precision = % of the points the GT assigns to the class's "
-                "instances that are truly foreground (false: ground / structure, or an object outside the 10 "
-                "classes); recall = % of the class's truly foreground points the GT calls foreground:", "",
+                "instances that are truly foreground (false: ground / structure); recall = % of the class's "
+                "truly foreground points the GT calls foreground:", "",
                 "| class | GT fg points | precision % | false fg: ground | true fg points | recall % |",
                 "|---|---:|---:|---:|---:|---:|"]
         out += [f"| {c} | {f.gt_fg} | {_fmt(f.precision, '.2f')} | {f.false_ground} | {f.true_fg} | "
@@ -765,8 +782,8 @@ def write_audit(results: Mapping[str, AuditResult], out_dir: Path | str) -> tupl
 
 
 __all__ = [
-    "CLASS_NAMES", "AuditAccumulator", "AuditResult", "FgStats", "GroupStats", "Motion", "PointTruth",
+    "BACKGROUND_CLASS", "CLASS_NAMES", "IGNORE_CODES", "OBJECT_CODES", "AuditAccumulator", "AuditResult", "FgStats", "GroupStats", "Motion", "PointTruth",
     "PolicySource", "SceneTruth", "audit_build", "audit_interpolators", "check_synthetic_dataroot",
-    "classify_motion", "comparison_markdown", "fg_matrix", "hist_bin", "hist_edges", "hist_percentile",
+    "class_code", "classify_motion", "comparison_markdown", "fg_matrix", "hist_bin", "hist_edges", "hist_percentile",
     "sample_truth", "true_rectifications", "write_audit",
 ]

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from nusc_flowgt.audit import (CLASS_NAMES, HIST_MIN_M, N_HIST_BINS, AuditAccumulator, AuditResult, Motion,
+from nusc_flowgt.audit import (BACKGROUND_CLASS, CLASS_NAMES, HIST_MIN_M, OBJECT_CODES, N_HIST_BINS, AuditAccumulator, AuditResult, Motion,
                                PolicySource, SceneTruth, hist_bin, audit_build, audit_interpolators, classify_motion,
-                               fg_matrix, hist_percentile, sample_truth, true_rectifications)
+                               class_code, fg_matrix, hist_percentile, sample_truth, true_rectifications)
 from nusc_flowgt.build import BuildConfig
 from nusc_flowgt.constants import DETECTION_CLASSES
 from nusc_flowgt.errors import FlowGTError
@@ -72,11 +72,13 @@ def test_hist_percentile_matches_numpy() -> None:
 
 def test_foreground_precision_and_recall_by_hand() -> None:
     """Points by GT class (row) and true class (column): precision per GT class, recall per true class."""
-    car, ped, bg, other = DETECTION_CLASSES.index("car"), DETECTION_CLASSES.index("pedestrian"), 11, 10
-    assert CLASS_NAMES[bg] == "background" and CLASS_NAMES[other] == "other"
+    car, ped, bg = DETECTION_CLASSES.index("car"), DETECTION_CLASSES.index("pedestrian"), BACKGROUND_CLASS
+    other = class_code("ignore", "animal")
+    assert CLASS_NAMES[bg] == "background" and CLASS_NAMES[other] == "ignore (animal)"
     sample = type("S", (), {})()
     sample.instance_class = ["car", "pedestrian"]
-    #                           car points      ground under the car   pedestrian  missed car  an 'other' object
+    sample.instance_category = ["vehicle.car", "human.pedestrian.adult"]
+    #                           car points      ground under the car   pedestrian  missed car  an animal (ignore)
     sample.instance = np.array([0, 0, 0, 0, 0, 0, 0, 0, 1, 1, -1, -1, 1])
     truth = type("T", (), {})()
     truth.class_code = np.array([car, car, car, car, car, car, bg, bg, ped, ped, car, car, other])
@@ -87,10 +89,11 @@ def test_foreground_precision_and_recall_by_hand() -> None:
     f_car, f_ped, f_all = res.foreground([car]), res.foreground([ped]), res.foreground()
     assert (f_car.gt_fg, f_car.true_pos, f_car.false_ground, f_car.true_fg, f_car.found) == (8, 6, 2, 8, 6)
     assert f_car.precision == pytest.approx(75.0) and f_car.recall == pytest.approx(75.0)
-    assert (f_ped.gt_fg, f_ped.true_pos, f_ped.false_ground) == (3, 2, 0)
-    assert f_ped.precision == pytest.approx(200 / 3) and f_ped.recall == pytest.approx(100.0)
-    assert (f_all.gt_fg, f_all.true_pos, f_all.true_fg, f_all.found) == (11, 8, 10, 8)
-    assert [c for c, _ in res.foreground_by_class()] == ["car", "pedestrian", "all"]
+    # the animal's point in the pedestrian's box is truly foreground (an object, another instance)
+    assert (f_ped.gt_fg, f_ped.true_pos, f_ped.false_ground) == (3, 3, 0)
+    assert f_ped.precision == pytest.approx(100.0) and f_ped.recall == pytest.approx(100.0)
+    assert (f_all.gt_fg, f_all.true_pos, f_all.true_fg, f_all.found) == (11, 9, 11, 9)
+    assert [c for c, _ in res.foreground_by_class()] == ["car", "pedestrian", "ignore (animal)", "all"]
     assert math.isnan(res.foreground([DETECTION_CLASSES.index("bus")]).precision)
     assert res.to_dict()["foreground"][0] == {"class": "car", "gt_fg": 8, "true_pos": 6, "true_fg": 8, "found": 6,
                                               "false_ground": 2, "precision": 75.0, "recall": 75.0}
@@ -130,7 +133,7 @@ def test_foreground_counts_match_the_build(linear: AuditResult, build: Path) -> 
     with BuildReader(build) as r:
         n_fg = sum(int((r.read(t).instance >= 0).sum()) for s in r.splits for t in r.sample_tokens(s))
     f = linear.foreground()
-    assert f.gt_fg == n_fg and f.true_fg == linear.group(DET).points
+    assert f.gt_fg == n_fg and f.true_fg == linear.group(OBJECT_CODES).points
     assert 95 < f.precision <= 100 and 95 < f.recall <= 100
     assert sum(g.gt_fg for c, g in linear.foreground_by_class() if c != "all") == f.gt_fg
     md = linear.to_markdown()
@@ -150,7 +153,7 @@ def test_no_margin_below_the_box_keeps_the_ground_background(tmp_path_factory: p
     assert new_f.true_fg == old_f.true_fg                       # the same points, another GT
     assert new_f.false_ground < 0.7 * old_f.false_ground and new_f.precision > old_f.precision
     assert new_f.recall > old_f.recall - 0.1
-    assert linear.group([11]).mean_error < old.group([11]).mean_error     # ground: less false flow
+    assert linear.group([BACKGROUND_CLASS]).mean_error < old.group([BACKGROUND_CLASS]).mean_error  # less false flow
     assert "0.1 m (sides, top) / 0.0 m (below)" in linear.to_markdown()
 
 

@@ -60,7 +60,8 @@ VISIBILITIES: Final[tuple[tuple[str, str, str], ...]] = (
     ("4", "v80-100", "visibility of whole object is between 80 and 100%"),
 )
 
-#: nuScenes-like mean box sizes ``(w, l, h)`` in metres, per detection class (and a few others).
+#: nuScenes-like mean box sizes ``(w, l, h)`` in metres, per detection class, and for a few categories
+#: without one (the bin, the emergency vehicles, the stroller, the animal, the bicycle rack).
 MEAN_SIZE: Final[dict[str, tuple[float, float, float]]] = {
     "car": (1.95, 4.62, 1.73),
     "truck": (2.51, 6.93, 2.84),
@@ -73,6 +74,12 @@ MEAN_SIZE: Final[dict[str, tuple[float, float, float]]] = {
     "pedestrian": (0.67, 0.73, 1.77),
     "traffic_cone": (0.41, 0.41, 1.07),
     "pushable_pullable": (0.62, 0.70, 1.10),
+    # categories without a detection class (class ``ignore``)
+    "ambulance": (2.35, 6.40, 2.75),
+    "police": (1.95, 4.95, 1.65),
+    "stroller": (0.62, 0.98, 1.10),
+    "animal": (0.36, 0.86, 0.62),
+    "bicycle_rack": (1.10, 3.60, 1.05),
 }
 
 #: Official v1.0-mini scenes: name -> location (the split comes from the devkit's lists).

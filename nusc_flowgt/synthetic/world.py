@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Final, Sequence
 
 import numpy as np
 
@@ -660,8 +660,87 @@ def _wander_path(rng: np.random.Generator, x: float, y: float, th: float, n_turn
     return Path(x, y, th, tuple(lengths), tuple(curvs))
 
 
+#: Speed ranges (m/s) of the moving objects without a detection class.
+EMERGENCY_SPEED: Final[tuple[float, float]] = (13.0, 17.0)
+STROLLER_SPEED: Final[tuple[float, float]] = (1.3, 1.6)
+ANIMAL_SPEED: Final[tuple[float, float]] = (1.5, 2.5)
+
+
+def _place_ignore_objects(rng: np.random.Generator, attempt: Callable[..., bool], mover: Callable[..., Agent],
+                          static_on: Callable[..., Agent], lanes: dict[str, Path], placer: _Placer,
+                          times: NDArrayF64, kf_xy: NDArrayF64, duration: float) -> None:
+    """At most one each of four objects whose category has no detection class (class ``ignore``):
+
+    * an ambulance or a police car driving fast (:data:`EMERGENCY_SPEED`) on a travel lane, passing
+      the ego: dynamic, a strong shadow effect;
+    * a stroller pushed along a sidewalk (:data:`STROLLER_SPEED`): moving over 0.5 m in a 0.45 s
+      window, so dynamic by the default threshold;
+    * an animal (a dog) wandering on a sidewalk (:data:`ANIMAL_SPEED`);
+    * a bicycle rack on a sidewalk, static.
+
+    Each goes through the same placement as every other agent (no overlap with the ego, structures
+    or earlier agents at any time, seen near the ego at a keyframe); one that does not fit is left out.
+
+    Args:
+        rng: their own generator (consumed only here).
+        attempt, mover, static_on: :func:`generate_world`'s placement helpers.
+        lanes: the lanes by name. placer: the scene's placer. times: ``(T,)`` s, the placer's times.
+        kf_xy: ``(K, 2)`` the LiDAR position at the keyframes. duration: scene length, s.
+    """
+    def emergency() -> list[Agent] | None:
+        lane = str(rng.choice(["M_bwd", "C_fwd", "C_bwd"], p=[0.6, 0.2, 0.2]))
+        v = rng.uniform(*EMERGENCY_SPEED)
+        t_meet = rng.uniform(0.2, 0.8) * duration
+        i = int(np.searchsorted(times, t_meet))
+        s = _pick_s_near(lanes[lane], placer.lidar_xy[i:i + 1], 20.0, rng)
+        if s is None:
+            return None
+        kind = "ambulance" if rng.random() < 0.5 else "police"
+        return [mover(lane, f"vehicle.emergency.{kind}", _size(rng, kind), SpeedProfile.constant(v), s, t_meet,
+                      refl=rng.uniform(40, 90))]
+
+    def sidewalk() -> tuple[str, float] | None:
+        lane = str(rng.choice(["M_walk_r", "M_walk_l", "C_walk_r", "C_walk_l"]))
+        s = _pick_s_near(lanes[lane], kf_xy, 35.0, rng)
+        return None if s is None else (lane, s)
+
+    def stroller() -> list[Agent] | None:
+        at = sidewalk()
+        if at is None:
+            return None
+        lane, s = at
+        base = lanes[lane] if rng.random() < 0.5 else lanes[lane].reversed()
+        sb = s if base is lanes[lane] else lanes[lane].length - s
+        return [mover(lane, "human.pedestrian.stroller", _size(rng, "stroller", 0.04),
+                      SpeedProfile.constant(rng.uniform(*STROLLER_SPEED)), sb, 0.0, refl=rng.uniform(15, 40),
+                      path=base)]
+
+    def animal() -> list[Agent] | None:
+        at = sidewalk()
+        if at is None:
+            return None
+        lane, s = at
+        x, y, th, _ = lanes[lane].pose(s)
+        th2 = float(th) + (math.pi if rng.random() < 0.5 else 0.0)
+        return [Agent("animal", _size(rng, "animal", 0.1), _wander_path(rng, float(x), float(y), th2, 4), 0.0,
+                      SpeedProfile.constant(rng.uniform(*ANIMAL_SPEED)), reflectivity=rng.uniform(10, 30))]
+
+    def bicycle_rack() -> list[Agent] | None:
+        at = sidewalk()
+        if at is None:
+            return None
+        lane, s = at
+        return [static_on(lane, s, "static_object.bicycle_rack", _size(rng, "bicycle_rack", 0.05),
+                          lateral=float(rng.choice([-1.3, 1.3])), refl=rng.uniform(60, 120))]
+
+    attempt(emergency, 80, 45.0, 2, 0.2)
+    attempt(stroller, 20, 40.0, 2, 0.1)
+    attempt(animal, 20, 40.0, 1, 0.1)
+    attempt(bicycle_rack, 20, 40.0, 1, 0.1)
+
+
 def generate_world(rng: np.random.Generator, duration: float, kf_times: NDArrayF64,
-                   anchor_xy: tuple[float, float]) -> SceneWorld:
+                   anchor_xy: tuple[float, float], rng_ignore: np.random.Generator | None = None) -> SceneWorld:
     """Generate one scene's world.
 
     Layout: a main road (straight, a curve of 45-90 m radius, straight) into a 4-way intersection
@@ -673,7 +752,8 @@ def generate_world(rng: np.random.Generator, duration: float, kf_times: NDArrayF
     cyclists; a parked truck and trailer; fast (10-15 m/s) bus and truck with trailer; then, scaled
     by the road length the scene sees, parked cars, a lead car accelerating away, a follower that
     brakes behind the ego, turning cars (constant turn rate), oncoming and crossing traffic (some
-    stop and go), walking/wandering/standing/crossing pedestrians, cyclists and bins.
+    stop and go), walking/wandering/standing/crossing pedestrians, cyclists and bins; last, with
+    ``rng_ignore``, a few objects without a detection class (:func:`_place_ignore_objects`).
 
     Args:
         rng: the scene's random generator (the only source of randomness).
@@ -681,6 +761,9 @@ def generate_world(rng: np.random.Generator, duration: float, kf_times: NDArrayF
         kf_times: ``(K,)`` keyframe times in seconds from the scene start (agents are placed so
             that they are seen at keyframes).
         anchor_xy: the global position of the ego at mid-scene (it fixes ``world_xy``).
+        rng_ignore: the generator of the objects without a detection class (None: none are placed).
+            Their own stream: every other object, the roads and the world pose are the same with or
+            without them.
 
     Returns:
         The :class:`SceneWorld`.
@@ -1038,6 +1121,8 @@ def generate_world(rng: np.random.Generator, duration: float, kf_times: NDArrayF
         attempt(bin_, 6, 45.0, 1, 0.1)
 
     n_ped = sum(ag.category.startswith("human") for ag in placer.agents)
+    if rng_ignore is not None:
+        _place_ignore_objects(rng_ignore, attempt, mover, static_on, L, placer, times, kf_xy, duration)
     desc = [f"Synthetic town, {turn} turn at intersection" if turn != "straight"
             else "Synthetic town, straight through intersection",
             "ego brakes and waits", f"{n_ped} peds"] + features + ["parked cars", "cross traffic"]

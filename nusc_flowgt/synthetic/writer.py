@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from nusc_flowgt.constants import CATEGORY_TO_DETECTION, DETECTION_CLASSES
+from nusc_flowgt.constants import CATEGORY_TO_DETECTION, DETECTION_CLASSES, IGNORE_CLASS, detection_class
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import quat_from_yaw, rotmat_to_quat, transform_from_pose
 from nusc_flowgt.lock import LOCK_NAME, FolderLock, ensure_unlocked
@@ -66,7 +66,7 @@ class SyntheticSummary:
         scenes: scene names, sorted.
         splits: scene name -> devkit split name.
         n_samples, n_sweeps, n_annotations, n_instances: table sizes (sweeps = LIDAR_TOP sample_data).
-        annotations_by_class: detection class (or ``"other"``) -> annotation count.
+        annotations_by_class: detection class (or ``"ignore"``) -> annotation count.
         points_per_sweep: ``(mean, min, max)`` points per sweep file.
         n_objects: simulated objects (annotated or not).
         seconds: wall time.
@@ -190,7 +190,8 @@ def generate_scene(job: SceneJob, progress: ProgressFn | None = None) -> SceneOu
     is_kf = np.arange(n_sweeps) % KEYFRAME_EVERY == 0
     kf_idx = np.nonzero(is_kf)[0]
 
-    world = generate_world(rng_world, job.duration, times[kf_idx], job.anchor_xy)
+    world = generate_world(rng_world, job.duration, times[kf_idx], job.anchor_xy,
+                           rng_ignore=_rng_for(job.seed, name, "ignore-objects"))
     model = lidar_mod.LidarModel()
 
     # --- poses as stored (quaternions rebuilt into matrices so that files and tables agree)
@@ -293,7 +294,7 @@ def generate_scene(job: SceneJob, progress: ProgressFn | None = None) -> SceneOu
             ann_by_kf[k].append(rec)
             annotated[i, j] = True
         chain(chain_recs)
-        cls = CATEGORY_TO_DETECTION.get(ag.category, "other")
+        cls = detection_class(ag.category)
         by_class[cls] = by_class.get(cls, 0) + len(chain_recs)
         inst_recs.append({"token": inst, "category_token": category_token(ag.category),
                           "nbr_annotations": len(chain_recs), "first_annotation_token": chain_recs[0]["token"],
@@ -566,7 +567,7 @@ class LoadedSummary:
     Attributes:
         scenes: scene names in table order.
         n_samples, n_sweeps, n_annotations: table sizes (sweeps = LIDAR_TOP sample_data records).
-        annotations_by_class: detection class (``"other"`` for the rest) -> annotation count.
+        annotations_by_class: detection class (``"ignore"`` for the rest) -> annotation count.
         points_per_sweep: ``(mean, min, max)`` from the ``.pcd.bin`` file sizes.
     """
 
@@ -587,9 +588,9 @@ def summarize_loaded(nusc: Any) -> LoadedSummary:
     from nusc_flowgt.constants import PCD_BIN_POINT_BYTES
 
     by_class: dict[str, int] = {c: 0 for c in DETECTION_CLASSES}
-    by_class["other"] = 0
+    by_class[IGNORE_CLASS] = 0
     for ann in nusc.sample_annotation:
-        c = CATEGORY_TO_DETECTION.get(ann["category_name"], "other")
+        c = detection_class(ann["category_name"])
         by_class[c] += 1
     sizes = []
     for sd in nusc.sample_data:
