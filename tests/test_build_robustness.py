@@ -224,7 +224,7 @@ def test_a_config_recorded_without_box_margin_below_reads_as_every_face_alike(tm
     broken = {**old, "config": {"gt": "?"}}
     assert _as_recorded_now(broken) is broken                        # left as found where it does not parse
     (tmp_path / "manifest.json").write_text(json.dumps({"config": old["config"], "dataset": {"version": VERSION},
-                                                        "splits": old["splits"]}))
+                                                        "splits": old["splits"], "schema_version": old["schema_version"]}))
     with pytest.raises(FlowGTError, match=r"gt.box_margin_below: 0.2 there, 0.0 now"):
         _check_out(tmp_path, now)
     with pytest.raises(FlowGTError, match=r"gt.box_margin_below: None there, 0.2 now"):
