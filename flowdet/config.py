@@ -39,6 +39,15 @@ class GridConfig:
 
     point_range: tuple[float, float, float, float, float, float] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
     pillar_size: tuple[float, float] = (0.2, 0.2)
+    #: ``(dx, dy, dz)`` of a voxel of the ``second`` backbone (``model.backbone="second"``; unused by pillars).
+    voxel_size: tuple[float, float, float] = (0.1, 0.1, 0.2)
+
+    @property
+    def voxel_shape(self) -> tuple[int, int, int]:
+        """``(nz, ny, nx)`` voxels of ``voxel_size`` over the point range."""
+        r, v = self.point_range, self.voxel_size
+        return (int(round((r[5] - r[2]) / v[2])), int(round((r[4] - r[1]) / v[1])),
+                int(round((r[3] - r[0]) / v[0])))
 
     @property
     def nx(self) -> int:
@@ -59,7 +68,17 @@ class ModelConfig:
     every level must reach the same output stride ``prod(backbone_strides[:i+1]) / upsample_strides[i]``.
     """
 
+    #: ``"pillars"`` (PointPillars: pillar feature net -> canvas) or ``"second"`` (SECOND: mean voxel
+    #: features -> 3D sparse convolutions -> height compression; :mod:`flowdet.model.second`).
+    backbone: str = "pillars"
     pfn_channels: int = 64
+    #: SECOND's sparse middle encoder: channels per stage (stage 0 at the voxel resolution), submanifold
+    #: convs per stage, the xy stride of the strided conv opening stages 1.. (z stride 2 each), and the
+    #: channels of the last conv (kernel 3 x 1 x 1, z stride 2) before height compression.
+    sparse_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 64])
+    sparse_blocks: list[int] = field(default_factory=lambda: [1, 2, 2, 2])
+    sparse_xy_strides: list[int] = field(default_factory=lambda: [2, 2, 2])
+    sparse_out_channels: int = 128
     backbone_layer_nums: list[int] = field(default_factory=lambda: [3, 5, 5])
     backbone_strides: list[int] = field(default_factory=lambda: [2, 2, 2])
     backbone_filters: list[int] = field(default_factory=lambda: [64, 128, 256])
@@ -195,9 +214,39 @@ class FlowDetConfig:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
+    @property
+    def canvas(self) -> tuple[float, float, int, int]:
+        """``(dx, dy, nx, ny)`` of the BEV canvas the 2D backbone reads: the pillar grid, or for
+        ``model.backbone="second"`` the voxel grid after the sparse encoder's xy strides."""
+        g, m = self.grid, self.model
+        if m.backbone != "second":
+            return g.pillar_size[0], g.pillar_size[1], g.nx, g.ny
+        s = math.prod(m.sparse_xy_strides)
+        _, ny, nx = g.voxel_shape
+        return g.voxel_size[0] * s, g.voxel_size[1] * s, nx // s, ny // s
+
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples become lists)."""
         return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def _validate_second(self) -> None:
+        """The voxel grid and sparse-encoder fields of ``model.backbone="second"``."""
+        g, m = self.grid, self.model
+        r = g.point_range
+        for axis, n, size, lo, hi in zip("zyx", g.voxel_shape, g.voxel_size[::-1], r[2::-1], r[5:2:-1]):
+            if size <= 0 or abs(n * size - (hi - lo)) > 1e-6:
+                raise FlowGTError(f"grid.voxel_size: the {axis} range {hi - lo} m is not a whole number of "
+                                  f"{size} m voxels")
+        if not m.sparse_channels or len(m.sparse_blocks) != len(m.sparse_channels) \
+                or len(m.sparse_xy_strides) != len(m.sparse_channels) - 1:
+            raise FlowGTError("model: sparse_channels and sparse_blocks need one value per stage and "
+                              "sparse_xy_strides one per stage after the first")
+        if any(s not in (1, 2) for s in m.sparse_xy_strides):
+            raise FlowGTError(f"model.sparse_xy_strides {m.sparse_xy_strides}: each must be 1 or 2")
+        s = math.prod(m.sparse_xy_strides)
+        _, ny, nx = g.voxel_shape
+        if nx % s or ny % s:
+            raise FlowGTError(f"grid: {nx}x{ny} voxels are not divisible by the sparse encoder's xy stride {s}")
 
     def validate(self) -> "FlowDetConfig":
         """Check cross-field consistency; raise :class:`FlowGTError` naming the bad option."""
@@ -210,9 +259,14 @@ class FlowDetConfig:
             if abs(n * size - (hi - lo)) > 1e-6:
                 raise FlowGTError(f"grid: the {axis} range {hi - lo} m is not a whole number of {size} m pillars")
         m = self.model
+        if m.backbone not in ("pillars", "second"):
+            raise FlowGTError(f"model.backbone={m.backbone!r}: use one of pillars, second")
         stride = m.out_stride
-        if g.nx % stride or g.ny % stride:
-            raise FlowGTError(f"grid {g.nx}x{g.ny} is not divisible by the model's output stride {stride}")
+        if m.backbone == "second":
+            self._validate_second()
+        _, _, cnx, cny = self.canvas
+        if cnx % stride or cny % stride:
+            raise FlowGTError(f"grid {cnx}x{cny} is not divisible by the model's output stride {stride}")
         if not (len(m.backbone_layer_nums) == len(m.backbone_strides) == len(m.backbone_filters)
                 == len(m.upsample_strides) == len(m.upsample_filters)):
             raise FlowGTError("model: backbone_layer_nums, backbone_strides, backbone_filters, "
@@ -279,7 +333,38 @@ def cpu_config() -> FlowDetConfig:
                          train=dataclasses.replace(tiny.train, epochs=12)).validate()
 
 
-PRESETS = {"paper": paper_config, "tiny": tiny_config, "cpu": cpu_config}
+def second_config() -> FlowDetConfig:
+    """The paper's SECOND setting: +-51.2 m x [-5, 3] m, 0.1 x 0.1 x 0.2 m voxels (40 x 1024 x 1024),
+    the sparse encoder 16, 32, 64, 64 channels (strides 1, 2, 2, 2) to a 0.8 m canvas of 2 x 128
+    channels, CenterPoint-SECOND's 2D backbone (5 + 5 convs, 128 / 256 channels, I0 of 512 channels
+    at 0.8 m, as the paper's pillar model) and lr 0.003."""
+    return FlowDetConfig(
+        name="second",
+        model=ModelConfig(
+            backbone="second",
+            backbone_layer_nums=[5, 5], backbone_strides=[1, 2], backbone_filters=[128, 256],
+            upsample_strides=[1.0, 2.0], upsample_filters=[256, 256]),
+        train=TrainConfig(lr_max=3e-3),
+    ).validate()
+
+
+def second_cpu_config() -> FlowDetConfig:
+    """SECOND sized for a 2-core CPU beside the ``cpu`` pillar preset: its range (+-25.6 m), its I0
+    grid (64 x 64 cells of 0.8 m), heads, losses and schedule, with SECOND's 3D part on
+    0.2 x 0.2 x 0.4 m voxels (20 x 256 x 256; xy strides 2, 2, 1) and a two-level 2D backbone."""
+    cpu = cpu_config()
+    model = dataclasses.replace(
+        cpu.model, backbone="second", sparse_channels=[16, 32, 64, 64], sparse_blocks=[1, 1, 1, 1],
+        sparse_xy_strides=[2, 2, 1], sparse_out_channels=64,
+        backbone_layer_nums=[1, 2], backbone_strides=[1, 2], backbone_filters=[64, 128],
+        upsample_strides=[1.0, 2.0], upsample_filters=[48, 48])
+    grid = dataclasses.replace(cpu.grid, voxel_size=(0.2, 0.2, 0.4))
+    return FlowDetConfig(name="second-cpu", grid=grid, model=model, loss=cpu.loss, data=cpu.data,
+                         train=cpu.train).validate()
+
+
+PRESETS = {"paper": paper_config, "tiny": tiny_config, "cpu": cpu_config,
+           "second": second_config, "second-cpu": second_cpu_config}
 
 
 def _set_fields(obj: Any, values: dict[str, Any], where: str) -> None:

@@ -3,13 +3,16 @@
 ::
 
     points (P, 5) --PillarFeatureNet--> canvas (B, C_pfn, ny, nx) --SECONDFPN--> I0 (B, C, H, W)
+       (model.backbone="second": --SECONDEncoder (mean VFE, 3D sparse convs, height compression)-->
+        canvas (B, C_out * D, ny / 8, nx / 8) over the voxel grid, see :mod:`flowdet.model.second`)
     corrector:  I0 + points --PointHead--> f_i (P, C_p), seg logits (P, 3), offsets o (P, 3)
                 [train] f_i + GT groups --ObjectHead--> (t, q) per (instance, sweep)
                 I0 + f_i at the corrected cloud (p + o for predicted-dynamic points, p for the
                 others) --BEVRectifier--> fused (B, C, H, W)
     fused (or I0 without corrector) --CenterHead--> heatmaps + boxes per class group
 
-``H = ny / out_stride``, ``W = nx / out_stride``. Points outside the point range are ignored;
+``H = ny / out_stride``, ``W = nx / out_stride`` (``ny``, ``nx`` those of the canvas,
+:attr:`flowdet.config.FlowDetConfig.canvas`). Points outside the point range are ignored;
 ``point_rows`` says which batch points the per-point outputs belong to.
 
 ``model.rectify_with`` chooses the offsets I1 is built with: the Point Head's (``pred``), the GT
@@ -34,6 +37,8 @@ from flowdet.model.object_head import ObjectHead, ObjectPrediction, make_local_g
 from flowdet.model.pillars import BEVGrid, PillarFeatureNet
 from flowdet.model.point_head import PointHead
 from flowdet.model.rectify import BEVRectifier
+from flowdet.model.second import SECONDEncoder
+from flowdet.model.voxel import VoxelGrid
 
 
 @dataclass
@@ -69,18 +74,31 @@ class FlowDetOutput:
 
 
 class FlowDet(nn.Module):
-    """The detector. ``cfg.model.corrector`` False gives the plain CenterPoint-PointPillars baseline."""
+    """The detector. ``cfg.model.corrector`` False gives the plain CenterPoint-PointPillars baseline;
+    ``cfg.model.backbone="second"`` replaces the pillar feature net by SECOND's 3D sparse encoder."""
 
     def __init__(self, cfg: FlowDetConfig) -> None:
         super().__init__()
         cfg.validate()
         m = cfg.model
         self.cfg = cfg
-        self.grid = BEVGrid.from_config(cfg.grid)
-        self.bev_grid = BEVGrid.from_config(cfg.grid, m.out_stride)
+        r = cfg.grid.point_range
+        dx, dy, nx, ny = cfg.canvas
+        s = m.out_stride
+        self.grid = BEVGrid(r[0], r[1], r[2], r[3], r[4], r[5], dx, dy, nx, ny)             # the canvas
+        self.bev_grid = BEVGrid(r[0], r[1], r[2], r[3], r[4], r[5], dx * s, dy * s, nx // s, ny // s)
         self.class_groups = [[DETECTION_CLASSES.index(c) for c in grp] for grp in m.class_groups]
-        self.pfn = PillarFeatureNet(self.grid, m.pfn_channels, normalize=m.input_norm)
-        self.backbone = SECONDFPN(m.pfn_channels, m.backbone_layer_nums, m.backbone_strides,
+        self.backbone_kind = m.backbone
+        if m.backbone == "second":
+            self.voxel_grid = VoxelGrid.from_config(cfg.grid)
+            self.sparse_encoder = SECONDEncoder(self.voxel_grid, m.sparse_channels, m.sparse_blocks,
+                                                m.sparse_xy_strides, m.sparse_out_channels, normalize=m.input_norm)
+            assert (self.sparse_encoder.ny, self.sparse_encoder.nx) == (ny, nx)
+            c_canvas = self.sparse_encoder.out_channels
+        else:
+            self.pfn = PillarFeatureNet(self.grid, m.pfn_channels, normalize=m.input_norm)
+            c_canvas = m.pfn_channels
+        self.backbone = SECONDFPN(c_canvas, m.backbone_layer_nums, m.backbone_strides,
                                   m.backbone_filters, m.upsample_strides, m.upsample_filters)
         c = self.backbone.out_channels
         self.corrector = m.corrector
@@ -98,7 +116,7 @@ class FlowDet(nn.Module):
         rows = torch.nonzero(self.grid.in_range(pts_all[:, :3]), as_tuple=False).squeeze(1)
         pts, bidx = pts_all[rows], batch.point_batch[rows]
         bsz = batch.batch_size
-        i0 = self.backbone(self.pfn(pts, bidx, bsz))
+        i0 = self.backbone(self.canvas(pts, bidx, bsz))
         if not self.corrector:
             return FlowDetOutput(point_rows=rows, heads=self.head(i0))
         ph = self.point_head(i0, pts, bidx)
@@ -131,6 +149,13 @@ class FlowDet(nn.Module):
             objects = self.object_head(feats, pts[:, :3], groups, sweep)
         return FlowDetOutput(point_rows=rows, heads=self.head(fused), seg_logits=seg, offset=offset,
                              flow=flow, dynamic=dynamic, fusion_weights=weights, objects=objects)
+
+    def canvas(self, points: Tensor, batch: Tensor, batch_size: int) -> Tensor:
+        """``(B, C_canvas, ny, nx)`` BEV canvas of ``(P, 5)`` in-range points (W frame): pillar features
+        or SECOND's height-compressed sparse encoder output, on :attr:`grid`."""
+        if self.backbone_kind == "second":
+            return self.sparse_encoder(points, batch, batch_size)
+        return self.pfn(points, batch, batch_size)
 
     def rectify_offsets(self, flow: Tensor, batch: Batch, rows: Tensor) -> Tensor:
         """``(Pk, 3)`` offsets that build I1: ``flow`` (predicted), the GT flow or 0 (``model.rectify_with``)."""
