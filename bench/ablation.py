@@ -12,6 +12,10 @@ budget:
 * ``zero_bound``: the same network, I1 built with every point where it is (``rectify_with=zero``):
   what the corrector's extra branch gives without any motion compensation.
 
+With ``--second`` it also trains the paper's second detector, SECOND (``--second-config``, default
+``second-cpu``), as a pair on the same data and seeds: ``second_baseline`` (no corrector) and
+``second_learned`` (the corrector with the learned flow), and reports their paired delta.
+
 It evaluates each on the val split and writes one Markdown report and one JSON file
 (``OUT/ablation.md``, ``OUT/ablation.json``): per-class AP by the devkit (``detection_cvpr_2019``,
 center-distance matching, mean over the 0.5/1/2/4 m thresholds) and by 3D IoU, mAP, NDS, each as
@@ -29,6 +33,7 @@ Usage::
     .venv/bin/python bench/ablation.py --out bench/_work/ablation --seeds 0 1 2 --steps 240 \
         --scenes 10 --duration 5 --nsweeps 5 --config cpu --diagnose
     .venv/bin/python bench/ablation.py --quick          # smoke size: a few minutes
+    .venv/bin/python bench/ablation.py ... --second    # also the SECOND pair (second-cpu config)
 """
 from __future__ import annotations
 
@@ -54,10 +59,16 @@ VARIANTS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("gt_bound", ("model.corrector=true", "model.rectify_with=gt")),
     ("zero_bound", ("model.corrector=true", "model.rectify_with=zero")),
 )
+#: The SECOND pair run with ``--second`` (at ``--second-config``, default ``second-cpu``): name -> overrides.
+SECOND_VARIANTS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("second_baseline", ("model.corrector=false",)),
+    ("second_learned", ("model.corrector=true", "model.rectify_with=pred")),
+)
 #: The deltas reported, ``(name, minuend, subtrahend)``, paired by seed.
 DELTAS: tuple[tuple[str, str, str], ...] = (
     ("learned - baseline", "learned", "baseline"), ("gt_bound - baseline", "gt_bound", "baseline"),
     ("gt_bound - zero_bound", "gt_bound", "zero_bound"), ("learned - zero_bound", "learned", "zero_bound"),
+    ("second_learned - second_baseline", "second_learned", "second_baseline"),
 )
 #: Classes of the per-class table (the paper's claim is about large moving ones).
 TABLE_CLASSES: tuple[str, ...] = ("car", "truck", "bus", "trailer", "pedestrian", "bicycle")
@@ -98,6 +109,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--diagnose", action="store_true",
                    help="also re-evaluate each learned model with its offsets set to 0 or to the GT at inference")
     p.add_argument("--quick", action="store_true", help="smoke size: 4 scenes of 2 s, 1 seed, 20 steps")
+    p.add_argument("--second", action="store_true",
+                   help="also train and evaluate the SECOND pair (no corrector / learned corrector)")
+    p.add_argument("--second-config", default="second-cpu",
+                   help="flowdet config of the SECOND pair (default second-cpu; --set applies to it too)")
     a = p.parse_args(argv)
     quick = {"seeds": [0], "steps": 20, "scenes": 4, "duration": 2.0, "nsweeps": 5}
     full = {"seeds": [0, 1, 2], "steps": 240, "scenes": 10, "duration": 5.0, "nsweeps": 5}
@@ -147,9 +162,20 @@ def make_data(a: argparse.Namespace, log: Callable[[str], None]) -> tuple[Path, 
     return root, build, train_split, val_split
 
 
-def variant_config(a: argparse.Namespace, variant: Sequence[str], seed: int, n_train: int) -> tuple[Any, int]:
-    """The config of one variant (``a.config`` + ``a.overrides`` + seed, the variant's overrides, epochs)
-    and its steps.
+def active_variants(a: argparse.Namespace) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    """The variants this run trains: :data:`VARIANTS`, and :data:`SECOND_VARIANTS` with ``--second``."""
+    return VARIANTS + (SECOND_VARIANTS if getattr(a, "second", False) else ())
+
+
+def config_name(a: argparse.Namespace, name: str) -> str:
+    """The config a variant starts from: ``a.second_config`` for the SECOND pair, else ``a.config``."""
+    return a.second_config if name.startswith("second_") else a.config
+
+
+def variant_config(a: argparse.Namespace, variant: Sequence[str], seed: int, n_train: int,
+                   config: str | None = None) -> tuple[Any, int]:
+    """The config of one variant (``config``, default ``a.config``, + ``a.overrides`` + seed, the
+    variant's overrides, epochs) and its steps.
 
     The step budget is rounded up to whole epochs (``epochs = ceil(steps / batches per epoch)``) so
     that the one-cycle schedule runs to its end; returns ``(config, epochs * batches per epoch)``.
@@ -157,7 +183,7 @@ def variant_config(a: argparse.Namespace, variant: Sequence[str], seed: int, n_t
     from flowdet.config import apply_overrides, load_config
     from flowdet.train import steps_per_epoch
 
-    cfg = load_config(a.config, list(a.overrides))
+    cfg = load_config(config or a.config, list(a.overrides))
     spe = steps_per_epoch(n_train, cfg.train.batch_size)
     epochs = max(1, math.ceil(a.steps / spe))
     cfg = apply_overrides(cfg, [f"train.seed={seed}", *variant, f"train.epochs={epochs}"])
@@ -173,7 +199,7 @@ def train_and_eval(a: argparse.Namespace, root: Path, build: Path, train_split: 
 
     run = a.out / "runs" / f"{name}_seed{seed}"
     source = BuildSource(build, train_split)
-    cfg, steps = variant_config(a, variant, seed, len(source))
+    cfg, steps = variant_config(a, variant, seed, len(source), config_name(a, name))
     done = run / "done.json"
     if not (done.is_file() and read_run_config(run).to_dict() == cfg.to_dict()
             and json.loads(done.read_text())["steps"] == steps):
@@ -289,7 +315,7 @@ def aggregate(per_run: dict[str, dict[int, dict[str, Any]]]) -> dict[str, Any]:
         detection[k] = row
     flow: dict[str, Any] = {}
     flowed = [v for v in variants if "flow" in per_run[v][seeds[0]] and per_run[v][seeds[0]].get("corrector", True)
-              and v != "baseline"]
+              and not v.endswith("baseline")]
     for label, get in FLOW_ROWS:
         row = {}
         zero = [get(_flow_of(per_run[flowed[0]][s], "zero_flow")) for s in seeds] if flowed else []
@@ -333,7 +359,7 @@ def table_markdown(agg: dict[str, Any]) -> str:
               "|---|" + "---:|" * len(variants)]
     for c in TABLE_CLASSES + ("mAP",):
         lines.append(f"| {c} | " + " | ".join(_fmt(d[f'iou/{c}'][v]) for v in variants) + " |")
-    flowed = [v for v in variants if v != "baseline"]
+    flowed = [v for v in variants if v != "baseline" and v in next(iter(agg["flow"].values()), {})]
     if agg["flow"] and flowed:
         lines += ["", "Scene flow of each corrected model's Point Head against zero flow (same val points; "
                   "`/zero` = ratio):", "",
@@ -398,9 +424,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     log(f"options: {vars(a)}")
     root, build, train_split, val_split = make_data(a, log)
-    per_run: dict[str, dict[int, dict[str, Any]]] = {v: {} for v, _ in VARIANTS}
+    variants = active_variants(a)
+    per_run: dict[str, dict[int, dict[str, Any]]] = {v: {} for v, _ in variants}
     for seed in a.seeds:
-        for name, variant in VARIANTS:
+        for name, variant in variants:
             per_run[name][seed] = train_and_eval(a, root, build, train_split, val_split, name, variant, seed, log)
     agg = aggregate(per_run)
     diag_md = ""
@@ -425,10 +452,13 @@ def main(argv: Sequence[str] | None = None) -> int:
               "train_samples": n_train, "val_samples": n_val, "config": a.config, "overrides": a.overrides,
               "steps_asked": a.steps, "steps": steps, "seeds": a.seeds, "threads": a.threads,
               "wall_s": round(time.time() - t0, 1),
-              "train_s": {f"{v}_seed{s}": per_run[v][s]["train"]["train_s"] for v, _ in VARIANTS for s in a.seeds},
-              "final_loss": {f"{v}_seed{s}": per_run[v][s]["final_loss"] for v, _ in VARIANTS for s in a.seeds}}
+              "second_config": a.second_config if a.second else None,
+              "train_s": {f"{v}_seed{s}": per_run[v][s]["train"]["train_s"] for v, _ in variants for s in a.seeds},
+              "final_loss": {f"{v}_seed{s}": per_run[v][s]["final_loss"] for v, _ in variants for s in a.seeds}}
     md = (f"# Corrector ablation ({a.version} synthetic, {a.scenes} scenes x {a.duration:g} s, {a.nsweeps} sweeps: "
-          f"{n_train} train / {n_val} val samples; config `{a.config}` {' '.join(a.overrides)}; {steps} steps)\n\n"
+          f"{n_train} train / {n_val} val samples; config `{a.config}`"
+          + (f" (SECOND pair: `{a.second_config}`)" if a.second else "")
+          + f" {' '.join(a.overrides)}; {steps} steps)\n\n"
           + table_markdown(agg) + claims_markdown(agg) + diag_md)
     (a.out / "ablation.md").write_text(md)
     (a.out / "ablation.json").write_text(json.dumps({"budget": budget, **agg}, indent=1))

@@ -7,6 +7,12 @@
 2. **Training step** at the ``--step-config`` config (default ``cpu``): forward, loss, backward and
    optimizer step on a batch of two full-window samples, the corrected model against the baseline,
    alternately in the same run (median seconds and their ratio; target <= 1.5).
+2b. **SECOND**: the latency comparison of 1. at ``--second-config`` (default ``second``: 0.1 x 0.1 x
+   0.2 m voxels, 3D sparse encoder), and the training step of the SECOND model at
+   ``--second-step-config`` (default ``second-cpu``) against the PointPillars model at
+   ``--pillar-step-config`` (default ``cpu``), both with the corrector, alternately in the same run
+   (ratio SECOND / PointPillars; target <= 2). ``--skip-second`` leaves them out, ``--only-second``
+   runs only them.
 3. **Loader**: samples per second of one DataLoader worker reading the build's shards (with the
    training augmentation), against reading the same samples with the devkit and computing the
    labels on the fly the way a ``__getitem__`` would without a build (multi-sweep loading as
@@ -18,7 +24,7 @@ The synthetic dataroot and its build are made once under ``--work`` (default ``b
 Usage::
 
     .venv/bin/python bench/bench_model.py [--device cpu|cuda] [--reps 5] [--loader-samples 6] [--threads N]
-        [--step-config cpu] [--step-reps 5]
+        [--step-config cpu] [--step-reps 5] [--skip-second | --only-second]
 """
 from __future__ import annotations
 
@@ -75,6 +81,12 @@ def latency(cfg_name: str, batch: Any, device: torch.device, reps: int,
         cfg = apply_overrides(load_config(cfg_name), [*overrides, f"model.corrector={str(corrector).lower()}"])
         torch.manual_seed(0)
         models[key] = FlowDet(cfg).to(device).eval()
+    return _alternate_latency(models, batch, device, reps, "corrector", "no_corrector")
+
+
+def _alternate_latency(models: dict[str, FlowDet], batch: Any, device: torch.device, reps: int,
+                       num: str, den: str) -> dict[str, Any]:
+    """Forward + decode seconds of ``models`` run alternately (inference mode); ratios ``num / den``."""
     batch = batch.to(device)
     times: dict[str, list[float]] = {k: [] for k in models}
     with torch.inference_mode():
@@ -89,8 +101,8 @@ def latency(cfg_name: str, batch: Any, device: torch.device, reps: int,
     res: dict[str, Any] = {k: {"median_s": statistics.median(v), "min_s": min(v), "reps": reps,
                                "params": sum(p.numel() for p in models[k].parameters())}
                            for k, v in times.items()}
-    res["ratio_median"] = res["corrector"]["median_s"] / res["no_corrector"]["median_s"]
-    res["ratio_min"] = res["corrector"]["min_s"] / res["no_corrector"]["min_s"]
+    res["ratio_median"] = res[num]["median_s"] / res[den]["median_s"]
+    res["ratio_min"] = res[num]["min_s"] / res[den]["min_s"]
     return res
 
 
@@ -107,6 +119,25 @@ def train_step_time(cfg_name: str, batch: Any, device: torch.device, reps: int,
         torch.manual_seed(0)
         model = FlowDet(cfg).to(device).train()
         runs[key] = (model, FlowDetLoss(cfg), torch.optim.AdamW(model.parameters(), lr=1e-4))
+    return _alternate_steps(runs, batch, device, reps, "corrector", "no_corrector")
+
+
+def backbone_step_time(second_cfg: str, pillar_cfg: str, batch: Any, device: torch.device, reps: int,
+                       overrides: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Training-step seconds of the SECOND model against the PointPillars model (both with the corrector,
+    each at its own config), alternately in one run; ratios SECOND / PointPillars."""
+    runs = {}
+    for key, name in (("second", second_cfg), ("pillars", pillar_cfg)):
+        cfg = apply_overrides(load_config(name), list(overrides))
+        torch.manual_seed(0)
+        model = FlowDet(cfg).to(device).train()
+        runs[key] = (model, FlowDetLoss(cfg), torch.optim.AdamW(model.parameters(), lr=1e-4))
+    return _alternate_steps(runs, batch, device, reps, "second", "pillars")
+
+
+def _alternate_steps(runs: dict[str, tuple[FlowDet, FlowDetLoss, torch.optim.Optimizer]], batch: Any,
+                     device: torch.device, reps: int, num: str, den: str) -> dict[str, Any]:
+    """Training-step seconds of ``runs`` (model, loss, optimizer) alternately; ratios ``num / den``."""
     batch = batch.to(device)
     times: dict[str, list[float]] = {k: [] for k in runs}
     for i in range(reps + 1):
@@ -122,8 +153,8 @@ def train_step_time(cfg_name: str, batch: Any, device: torch.device, reps: int,
                 times[key].append(time.perf_counter() - t0)
     res: dict[str, Any] = {k: {"median_s": statistics.median(v), "min_s": min(v), "reps": reps}
                            for k, v in times.items()}
-    res["ratio_median"] = res["corrector"]["median_s"] / res["no_corrector"]["median_s"]
-    res["ratio_min"] = res["corrector"]["min_s"] / res["no_corrector"]["min_s"]
+    res["ratio_median"] = res[num]["median_s"] / res[den]["median_s"]
+    res["ratio_min"] = res[num]["min_s"] / res[den]["min_s"]
     return res
 
 
@@ -166,6 +197,13 @@ def main() -> None:
     ap.add_argument("--step-config", default="cpu", help="config of the training-step comparison")
     ap.add_argument("--step-reps", type=int, default=5)
     ap.add_argument("--skip-step", action="store_true")
+    ap.add_argument("--second-config", default="second", help="config of the SECOND latency comparison")
+    ap.add_argument("--second-step-config", default="second-cpu",
+                    help="SECOND config of the SECOND / PointPillars training-step comparison")
+    ap.add_argument("--pillar-step-config", default="cpu",
+                    help="PointPillars config of the SECOND / PointPillars training-step comparison")
+    ap.add_argument("--skip-second", action="store_true", help="no SECOND measurements")
+    ap.add_argument("--only-second", action="store_true", help="only the SECOND measurements")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     ap.add_argument("--set", action="append", default=[], help="config override for both models (repeatable)")
     args = ap.parse_args()
@@ -181,19 +219,33 @@ def main() -> None:
     batch = collate([src.read(full)])
     report: dict[str, Any] = {"device": str(device), "torch_threads": torch.get_num_threads(),
                               "loadavg_start": os.getloadavg()[0], "points": int(batch.points.shape[0])}
-    report["latency"] = latency(args.config, batch, device, args.reps, tuple(args.set))
-    lat = report["latency"]
-    print(f"[latency] {args.config} config, {report['points']} points, {device}: corrector "
-          f"{lat['corrector']['median_s'] * 1e3:.0f} ms, no-corrector {lat['no_corrector']['median_s'] * 1e3:.0f} ms, "
-          f"ratio {lat['ratio_median']:.3f} (min-based {lat['ratio_min']:.3f}; target <= 1.25)")
-    if not args.skip_step:
-        second = sweeps.index(max(sweeps), full + 1) if sweeps.count(max(sweeps)) > 1 else full
-        pair = collate([src.read(full), src.read(second)])
+    second = sweeps.index(max(sweeps), full + 1) if sweeps.count(max(sweeps)) > 1 else full
+    pair = collate([src.read(full), src.read(second)])
+    if not args.only_second:
+        report["latency"] = latency(args.config, batch, device, args.reps, tuple(args.set))
+        lat = report["latency"]
+        print(f"[latency] {args.config} config, {report['points']} points, {device}: corrector "
+              f"{lat['corrector']['median_s'] * 1e3:.0f} ms, no-corrector "
+              f"{lat['no_corrector']['median_s'] * 1e3:.0f} ms, "
+              f"ratio {lat['ratio_median']:.3f} (min-based {lat['ratio_min']:.3f}; target <= 1.25)")
+    if not args.skip_second:
+        report["second_latency"] = lat = latency(args.second_config, batch, device, args.reps, tuple(args.set))
+        print(f"[SECOND latency] {args.second_config} config, {report['points']} points, {device}: corrector "
+              f"{lat['corrector']['median_s'] * 1e3:.0f} ms, no-corrector "
+              f"{lat['no_corrector']['median_s'] * 1e3:.0f} ms, "
+              f"ratio {lat['ratio_median']:.3f} (min-based {lat['ratio_min']:.3f}; target <= 1.25)")
+        report["second_step"] = st = backbone_step_time(args.second_step_config, args.pillar_step_config, pair,
+                                                        device, args.step_reps, tuple(args.set))
+        print(f"[SECOND / PointPillars step] {args.second_step_config} against {args.pillar_step_config}, "
+              f"batch of 2 ({int(pair.points.shape[0])} points), {device}: SECOND "
+              f"{st['second']['median_s']:.2f} s, PointPillars {st['pillars']['median_s']:.2f} s, "
+              f"ratio {st['ratio_median']:.2f} (min-based {st['ratio_min']:.2f}; target <= 2)")
+    if not args.skip_step and not args.only_second:
         report["train_step"] = st = train_step_time(args.step_config, pair, device, args.step_reps, tuple(args.set))
         print(f"[train step] {args.step_config} config, batch of 2 ({int(pair.points.shape[0])} points), {device}: "
               f"corrector {st['corrector']['median_s']:.2f} s, no-corrector {st['no_corrector']['median_s']:.2f} s, "
               f"ratio {st['ratio_median']:.2f} (min-based {st['ratio_min']:.2f}; target <= 1.5)")
-    if not args.skip_loader:
+    if not args.skip_loader and not args.only_second:
         n = min(args.loader_samples, len(src))
         bcfg = BuildReader(out).config
         gt = bcfg.get("gt", {})

@@ -131,3 +131,50 @@ def test_second_overfits_one_sample(tmp_path: Path) -> None:
     zero_epe = np.linalg.norm(sample.flow[dyn], axis=1).mean()
     print(f"SECOND overfit: dynamic EPE {epe:.3f} m, zero flow {zero_epe:.3f} m")
     assert epe < 0.5 * zero_epe, (epe, zero_epe)
+
+
+def _ablation_module():  # type: ignore[no-untyped-def]
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "ablation.py"
+    spec = importlib.util.spec_from_file_location("ablation_second", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _fake_metrics(bus_ap: float, epe_dyn: float, corrector: bool) -> dict:
+    seg = {"count": 10, "EPE": epe_dyn, "AccS": 0.1, "AccR": 0.2}
+    flow = {"overall": seg, "by_segment": {"background": seg, "static_fg": seg, "dynamic_fg": seg},
+            "dynamic_fg_past_sweeps": seg, "threeway": {"EPE_3way": epe_dyn}, "bucketed": None}
+    classes = {c: {"AP": 0.0, "num_gt": 3} for c in DETECTION_CLASSES}
+    dist = {c: (bus_ap if c == "bus" else 0.0) for c in DETECTION_CLASSES}
+    return {"detection": {"iou": {"mAP": 0.1, "classes": classes},
+                          "nuscenes": {"mean_dist_aps": dist, "mean_ap": 0.2, "nd_score": 0.3}},
+            "flow": {"model": flow, "zero_flow": dict(flow, overall=dict(seg, EPE=2.0))}, "corrector": corrector}
+
+
+def test_ablation_second_pair_options_and_table() -> None:
+    ab = _ablation_module()
+    plain = ab.parse_args(["--quick"])
+    assert [v for v, _ in ab.active_variants(plain)] == ["baseline", "learned", "gt_bound", "zero_bound"]
+    a = ab.parse_args(["--quick", "--second"])
+    names = [v for v, _ in ab.active_variants(a)]
+    assert names[-2:] == ["second_baseline", "second_learned"]
+    assert ab.config_name(a, "second_learned") == "second-cpu" and ab.config_name(a, "learned") == "cpu"
+    cfg, steps = ab.variant_config(a, dict(ab.SECOND_VARIANTS)["second_learned"], 0, 16,
+                                   ab.config_name(a, "second_learned"))
+    base, base_steps = ab.variant_config(a, dict(ab.VARIANTS)["baseline"], 0, 16)
+    assert cfg.model.backbone == "second" and cfg.model.corrector and base.model.backbone == "pillars"
+    assert steps == base_steps                                   # the same step budget as the pillar rows
+    per_run = {"baseline": {0: _fake_metrics(0.1, 2.0, False)}, "learned": {0: _fake_metrics(0.2, 1.0, True)},
+               "second_baseline": {0: _fake_metrics(0.15, 2.0, False)},
+               "second_learned": {0: _fake_metrics(0.25, 0.5, True)}}
+    agg = ab.aggregate(per_run)
+    delta = agg["detection"]["dist/bus"]["second_learned - second_baseline"]
+    assert delta["mean"] == pytest.approx(10.0)
+    assert set(agg["flow"]["EPE dynamic foreground (m)"]) == {"zero_flow", "learned", "learned/zero",
+                                                              "second_learned", "second_learned/zero"}
+    md = ab.table_markdown(agg)
+    assert "second_learned - second_baseline" in md and "second_learned/zero" in md
