@@ -68,7 +68,7 @@ def test_wheel_installed_elsewhere_runs_the_main_commands(tmp_path: Path) -> Non
     (wheel,) = dist.glob("nusc_flowgt-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     for f in ("infos", "shard", "manifest", "gtdb"):
-        assert f"nusc_flowgt/data_schema/v2/{f}.json" in names
+        assert f"nusc_flowgt/data_schema/v3/{f}.json" in names
     assert "nusc_flowgt_cli/flowgt.py" in names and "nusc_flowgt_cli/flowdet.py" in names
     assert not [n for n in names if n.split("/")[0] in ("cli", "data_schema")]  # no generic top-level names
 
