@@ -201,7 +201,7 @@ class Batch:
         inst_batch: ``(M,)`` int64 sample of each instance.
         inst_class: ``(M,)`` int64 index into ``DETECTION_CLASSES``, :data:`NO_CLASS` (-1) for ``ignore``
             instances (no detection target; their points keep flow GT and count in the flow losses).
-        inst_annotated: ``(M,)`` bool, detection targets.
+        inst_annotated: ``(M,)`` bool, annotated at the keyframe (detection targets where ``inst_class >= 0``).
         inst_dynamic: ``(M,)`` bool.
         motions: ``(M, K, 4, 4)`` float32 rectification transforms in W.
         motion_valid: ``(M, K)`` bool.

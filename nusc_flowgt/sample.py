@@ -36,8 +36,9 @@ class Sample:
         instance_class: ``M`` detection class names, ``"ignore"`` for an object whose category has
             none (:data:`nusc_flowgt.constants.IGNORE_CLASS`: it has flow GT, detection skips it).
         instance_dynamic: ``(M,)`` bool, box center moved more than the threshold over the window.
-        instance_annotated: ``(M,)`` bool, annotated at this keyframe (a detection target). False for
-            instances seen only at an earlier keyframe, kept so their points are marked invalid.
+        instance_annotated: ``(M,)`` bool, annotated at this keyframe (a detection target unless its
+            class is ``ignore``). False for instances seen only at an earlier keyframe, kept so their
+            points are marked invalid.
         motions: ``(M, K, 4, 4)`` float32 rectification transforms ``W_T_O(t) @ inv(W_T_O(t-k))``;
             identity where undefined.
         motion_valid: ``(M, K)`` bool.

@@ -387,3 +387,24 @@ def test_audit_shows_them_by_category_against_the_truth(build: Path, synthetic_m
     assert "| ignore (human.pedestrian.stroller) | constant_velocity |" in md
     assert CLASS_NAMES[stroller] == "ignore (human.pedestrian.stroller)"
     assert math.isfinite(s.mean_error)
+
+
+def test_validate_checks_each_class_against_its_category() -> None:
+    """An infos table whose ``gt_names`` disagree with ``category`` (or miss an entry) is reported."""
+    import pyarrow as pa
+
+    from nusc_flowgt.schema import _check_classes
+
+    ok = pa.table({"token": ["s0"], "instance_count": [3],
+                   "gt_names": [["car", "ignore", "pedestrian"]],
+                   "category": [["vehicle.car", "animal", "human.pedestrian.adult"]]})
+    assert _check_classes(ok, "infos/mini_val.parquet") == []
+    wrong = pa.table({"token": ["s0", "s1"], "instance_count": [1, 2],
+                      "gt_names": [["car"], ["pedestrian", "ignore"]],
+                      "category": [["vehicle.car"], ["human.pedestrian.stroller", "vehicle.car"]]})
+    assert _check_classes(wrong, "infos/mini_val.parquet") == [
+        "infos/mini_val.parquet: sample s1: an instance of category 'human.pedestrian.stroller' has class "
+        "'pedestrian', expected 'ignore'"]
+    short = pa.table({"token": ["s0"], "instance_count": [2], "gt_names": [["car", "car"]],
+                      "category": [["vehicle.car"]]})
+    assert _check_classes(short, "x.parquet") == ["x.parquet: sample s0 has 2 instances but 2 gt_names and 1 categories"]
