@@ -158,6 +158,62 @@ def _alternate_steps(runs: dict[str, tuple[FlowDet, FlowDetLoss, torch.optim.Opt
     return res
 
 
+def sparse_vs_dense(cfg_name: str, batch: Any, device: torch.device, reps: int, channels: int = 16) -> dict[str, Any]:
+    """One submanifold 3x3x3 conv (``channels`` -> ``channels``) on the voxels of ``batch`` at the voxel
+    grid of ``cfg_name`` against ``torch.nn.functional.conv3d`` on the same grid made dense, forward and
+    forward + backward, alternately (median seconds). The rulebook is built once, untimed, as every
+    submanifold layer of a stage after the first reuses it; its build time is reported apart."""
+    import torch.nn.functional as F
+
+    from flowdet.model.sparse import SubMConv3d, submanifold_rulebook
+    from flowdet.model.voxel import MeanVFE, VoxelGrid
+
+    cfg = load_config(cfg_name)
+    grid = VoxelGrid.from_config(cfg.grid)
+    pts = batch.points.to(device)
+    r = cfg.grid.point_range
+    keep = ((pts[:, 0] >= r[0]) & (pts[:, 0] < r[3]) & (pts[:, 1] >= r[1]) & (pts[:, 1] < r[4])
+            & (pts[:, 2] >= r[2]) & (pts[:, 2] < r[5]))
+    vox = MeanVFE(grid)(pts[keep], batch.point_batch.to(device)[keep], batch.batch_size)
+    gen = torch.Generator().manual_seed(0)
+    feats = torch.randn(vox.features.shape[0], channels, generator=gen).to(device)
+    x = vox.replace_features(feats.requires_grad_(True))
+    torch.manual_seed(0)
+    conv = SubMConv3d(channels, channels).to(device)
+    sync(device)
+    t0 = time.perf_counter()
+    submanifold_rulebook(x, conv.kernel)
+    sync(device)
+    rulebook_s = time.perf_counter() - t0
+    conv(x)                                               # builds and caches the rulebook
+    dense = x.dense().detach().requires_grad_(True)
+    weight = conv.dense_weight().detach().requires_grad_(True)
+    runs = {"sparse_fwd": lambda: conv(x),
+            "dense_fwd": lambda: F.conv3d(dense, weight, padding=1),
+            "sparse_fwd_bwd": lambda: conv(x).features.sum().backward(),
+            "dense_fwd_bwd": lambda: F.conv3d(dense, weight, padding=1).sum().backward()}
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    for i in range(reps + 1):
+        for key, fn in runs.items():
+            sync(device)
+            t0 = time.perf_counter()
+            if key.endswith("fwd"):
+                with torch.no_grad():
+                    fn()
+            else:
+                fn()
+            sync(device)
+            if i:
+                times[key].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    nz, ny, nx = grid.shape
+    return {"config": cfg_name, "voxels": int(x.features.shape[0]), "grid": [nz, ny, nx],
+            "active_fraction": x.features.shape[0] / (batch.batch_size * nz * ny * nx), "channels": channels,
+            "rulebook_s": rulebook_s, "median_s": med, "reps": reps,
+            "dense_over_sparse_fwd": med["dense_fwd"] / med["sparse_fwd"],
+            "dense_over_sparse_fwd_bwd": med["dense_fwd_bwd"] / med["sparse_fwd_bwd"]}
+
+
 def loader_rate(out: Path, split: str, n: int, augment: bool) -> float:
     """Samples per second of one DataLoader worker over the first ``n`` samples of the split."""
     from torch.utils.data import DataLoader, Subset
@@ -229,6 +285,13 @@ def main() -> None:
               f"{lat['no_corrector']['median_s'] * 1e3:.0f} ms, "
               f"ratio {lat['ratio_median']:.3f} (min-based {lat['ratio_min']:.3f}; target <= 1.25)")
     if not args.skip_second:
+        report["sparse_conv"] = sc = sparse_vs_dense(args.second_step_config, batch, device, args.reps)
+        print(f"[sparse conv] {sc['config']} voxel grid {sc['grid']}, {sc['voxels']} voxels "
+              f"({100 * sc['active_fraction']:.2f} % active), {sc['channels']} channels, {device}: submanifold "
+              f"{sc['median_s']['sparse_fwd'] * 1e3:.0f} ms forward / {sc['median_s']['sparse_fwd_bwd'] * 1e3:.0f} ms "
+              f"forward+backward, dense conv3d {sc['median_s']['dense_fwd'] * 1e3:.0f} / "
+              f"{sc['median_s']['dense_fwd_bwd'] * 1e3:.0f} ms: {sc['dense_over_sparse_fwd']:.1f}x / "
+              f"{sc['dense_over_sparse_fwd_bwd']:.1f}x; rulebook {sc['rulebook_s'] * 1e3:.0f} ms once per stage")
         report["second_latency"] = lat = latency(args.second_config, batch, device, args.reps, tuple(args.set))
         print(f"[SECOND latency] {args.second_config} config, {report['points']} points, {device}: corrector "
               f"{lat['corrector']['median_s'] * 1e3:.0f} ms, no-corrector "
