@@ -154,25 +154,17 @@ def submanifold_rulebook(x: SparseTensor, kernel: Triple, dilation: Triple = (1,
     if any(k % 2 == 0 for k in kernel):
         raise ValueError(f"a submanifold convolution needs an odd kernel, got {kernel}")
     idx = x.indices
-    offs = (kernel_offsets(kernel, idx.device) - torch.tensor(kernel, device=idx.device) // 2) \
-        * torch.tensor(dilation, device=idx.device)
-    rows = torch.arange(idx.shape[0], device=idx.device)
-    ins, outs, splits = [], [], []
+    dev = idx.device
+    offs = (kernel_offsets(kernel, dev) - torch.tensor(kernel, device=dev) // 2) * torch.tensor(dilation, device=dev)
+    n, k_vol = idx.shape[0], offs.shape[0]
     centre = int(torch.nonzero((offs == 0).all(dim=1))[0])
-    for k in range(offs.shape[0]):
-        if k == centre:                         # the centre offset pairs every site with itself
-            ins.append(rows)
-            outs.append(rows)
-            splits.append(rows.numel())
-            continue
-        q = idx.clone()
-        q[:, 1:] += offs[k]
-        src = x.lookup(q)
-        ok = src >= 0
-        ins.append(src[ok])
-        outs.append(rows[ok])
-        splits.append(int(ok.sum()))
-    return Rulebook(torch.cat(ins), torch.cat(outs), splits, idx.shape[0], identity=centre)
+    q = idx[None].repeat(k_vol, 1, 1)                                     # (K, N, 4)
+    q[:, :, 1:] += offs[:, None]
+    src = x.lookup(q.view(-1, 4)).view(k_vol, n)                          # (K, N) input row or -1
+    src[centre] = torch.arange(n, device=dev)                             # every site is its own centre
+    kk, out_rows = torch.nonzero(src >= 0, as_tuple=True)                 # grouped by offset
+    splits = torch.bincount(kk, minlength=k_vol).tolist()
+    return Rulebook(src[kk, out_rows], out_rows, splits, n, identity=centre)
 
 
 def strided_rulebook(x: SparseTensor, kernel: Triple, stride: Triple, padding: Triple,
