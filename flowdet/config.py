@@ -147,6 +147,8 @@ class LossConfig:
     #: (0 = all of them; sorting every point for Lovasz costs more than the rest of the point losses)
     seg_points: int = 65536
     w_offset: float = 1.0
+    #: the offset term on GT-static foreground points (their GT flow, about 0); 0 = dynamic points only
+    w_offset_static: float = 0.0
     w_consistency: float = 1.0
     #: the consistency weight ramps linearly from 0 to ``w_consistency`` between these fractions of training
     #: (the Object Head learns from its own GT terms first).

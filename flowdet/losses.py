@@ -7,7 +7,8 @@
 * ``L_points``: weighted cross-entropy + Lovasz-Softmax on the 3 segment classes (flow-valid
   points; a random subset of ``loss.seg_points`` of them per batch, which estimates both terms at a
   fraction of the cost of sorting every point); offset smooth-L1 over GT-dynamic points (``p + o`` vs ``R* p``, i.e. ``o`` vs the GT
-  flow); consistency smooth-L1 between ``p + o`` and ``T p`` over the Object Head's points. Its
+  flow) and, weighted by ``loss.w_offset_static``, over GT-static foreground points (GT flow about 0:
+  a static object the Point Head takes for a moving one is then not moved far); consistency smooth-L1 between ``p + o`` and ``T p`` over the Object Head's points. Its
   weight ramps in over ``loss.consistency_ramp`` (fractions of training; :attr:`FlowDetLoss.progress`)
   and, with ``loss.consistency_detach_object``, ``T p`` is a fixed target: the Object Head learns
   from its own GT terms and guides the Point Head, and the two cannot agree on the identity
@@ -129,7 +130,7 @@ class FlowDetLoss:
         if out.objects is not None:
             terms.update(self.object_terms(out, batch))
         weights = {"heatmap": lc.w_heatmap, "box": lc.w_box, "seg_ce": lc.w_seg_ce, "lovasz": lc.w_lovasz,
-                   "offset": lc.w_offset, "consistency": self.consistency_weight(),
+                   "offset": lc.w_offset, "offset_static": lc.w_offset_static, "consistency": self.consistency_weight(),
                    "obj_translation": lc.w_obj_translation, "obj_rotation": lc.w_obj_rotation,
                    "obj_reconstruction": lc.w_obj_reconstruction}
         total = sum(weights[k] * v for k, v in terms.items())
@@ -159,6 +160,7 @@ class FlowDetLoss:
         valid_rows = torch.nonzero(batch.flow_valid[rows], as_tuple=False).squeeze(1)
         seg_t = seg_all[valid_rows]
         dyn = valid_rows[seg_t == int(Segment.DYNAMIC_FG)]
+        static = valid_rows[seg_t == int(Segment.STATIC_FG)]
         n_seg = self.lc.seg_points
         if 0 < n_seg < seg_t.numel():   # a random subset (torch's global generator) estimates both terms
             keep = torch.randperm(seg_t.numel(), device=seg_t.device)[:n_seg]
@@ -173,6 +175,9 @@ class FlowDetLoss:
         else:
             offset = out.offset.sum() * 0.0
         terms = {"seg_ce": ce, "lovasz": lov, "offset": offset}
+        if self.lc.w_offset_static > 0:
+            terms["offset_static"] = (smooth_l1(out.offset[static], batch.flow[rows[static]], beta).sum(1).mean()
+                                      if static.numel() else out.offset.sum() * 0.0)
         if out.objects is not None:
             obj = out.objects
             g = obj.groups

@@ -151,3 +151,27 @@ def test_total_loss_is_the_weighted_sum_and_backpropagates() -> None:
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
     assert model.object_head.out_mlp[-1].weight.grad.abs().sum() > 0
     assert model.rectifier.weight_convs[0].weight.grad.abs().sum() > 0
+
+
+def test_offset_term_on_static_foreground_points_is_weighted_in_only_when_asked() -> None:
+    rng = np.random.default_rng(2)
+    batch = collate([make_synthetic_sample(rng, token="a"), make_synthetic_sample(rng, token="b")])
+    cfg = tiny_config()
+    model = FlowDet(cfg).train()
+    out = model(batch)
+    _, logs = FlowDetLoss(cfg)(model, out, batch)
+    assert "offset_static" not in logs            # default: dynamic points only
+    cfg.loss.w_offset_static = 2.5
+    total, logs = FlowDetLoss(cfg)(model, out, batch)
+    rows = out.point_rows
+    static = (batch.segment[rows] == 1) & batch.flow_valid[rows]
+    assert static.sum() > 0
+    manual = smooth_l1(out.offset[static], batch.flow[rows][static], cfg.loss.smooth_l1_beta).sum(1).mean()
+    assert logs["offset_static"] == pytest.approx(manual.item(), rel=1e-5)
+    lc = cfg.loss
+    expected = (lc.w_heatmap * logs["heatmap"] + lc.w_box * logs["box"] + lc.w_seg_ce * logs["seg_ce"]
+                + lc.w_lovasz * logs["lovasz"] + lc.w_offset * logs["offset"] + 2.5 * logs["offset_static"]
+                + lc.w_consistency * logs["consistency"] + lc.w_obj_translation * logs["obj_translation"]
+                + lc.w_obj_rotation * logs["obj_rotation"] + lc.w_obj_reconstruction * logs["obj_reconstruction"])
+    assert logs["total"] == pytest.approx(expected, rel=1e-5)
+    total.backward()
