@@ -29,6 +29,7 @@ import numpy as np
 from nusc_flowgt._types import NDArrayF64, NDArrayFloat, NDArrayInt
 from nusc_flowgt.constants import Segment
 from nusc_flowgt.geometry import box_corners_bev
+from nusc_flowgt.gt.labels import center_displacement
 from nusc_flowgt.sample import Sample
 
 #: Inches of a main BEV panel (square) and of a zoom panel.
@@ -87,17 +88,11 @@ def figure_size(n_variants: int, n_zoom: int, with_features: bool, dpi: int = DP
 def instance_displacement(sample: Sample) -> NDArrayF64:
     """``(M,)`` metres each instance's box center moves from the oldest sweep with a box to the keyframe.
 
-    NaN where the instance has no keyframe box or no earlier box (the dynamic flag's measure,
-    docs/design.md section 3, recomputed from ``boxes_sweep`` for display).
+    The dynamic flag's measure (:func:`nusc_flowgt.gt.labels.center_displacement`, docs/design.md
+    section 3) on ``boxes_sweep``, NaN where the instance has no keyframe box or no earlier box.
     """
     c = sample.boxes_sweep[..., :3]
-    has = np.isfinite(c).all(axis=2)
-    m, k = has.shape
-    if m == 0:
-        return np.zeros(0)
-    oldest = k - 1 - np.argmax(has[:, ::-1], axis=1)
-    d = np.linalg.norm(c[np.arange(m), 0] - c[np.arange(m), oldest], axis=1)
-    return np.where(has[:, 0] & (oldest > 0), d, np.nan)
+    return center_displacement(c, np.isfinite(c).all(axis=2), missing=np.nan)
 
 
 def pick_zoom_instances(sample: Sample, n: int = MAX_ZOOM, min_points: int = MIN_ZOOM_POINTS,

@@ -53,7 +53,7 @@ from nusc_flowgt.constants import BoxSource, Segment
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import inv_transform, yaw_from_rotmat
 from nusc_flowgt.gt import _kernels
-from nusc_flowgt.gt.interp import INTERP_METHODS, OUTSIDE_POLICIES, PackedTracks, SweepBoxes, Track
+from nusc_flowgt.gt.interp import PackedTracks, SweepBoxes, Track, check_interp_options
 
 NDArrayI32 = npt.NDArray[np.int32]
 
@@ -109,11 +109,7 @@ class GTConfig:
     extrapolated_valid: bool = True
 
     def __post_init__(self) -> None:
-        if self.interp not in INTERP_METHODS:
-            raise FlowGTError(f"unknown --interp {self.interp!r}; use one of {', '.join(INTERP_METHODS)}")
-        if self.outside not in OUTSIDE_POLICIES:
-            raise FlowGTError(
-                f"unknown box policy outside the annotations {self.outside!r}; use one of {', '.join(OUTSIDE_POLICIES)}")
+        check_interp_options(self.interp, self.outside)
         if not (math.isfinite(self.box_margin) and self.box_margin >= 0):
             raise FlowGTError(f"--box-margin must be a finite number of metres >= 0, got {self.box_margin}")
         if not (math.isfinite(self.box_margin_below) and self.box_margin_below >= 0):
@@ -358,7 +354,7 @@ def rectification_transforms(W_T_O: NDArrayFloat, valid: NDArrayBool) -> NDArray
     return out
 
 
-def center_displacement(centers: NDArrayFloat, has_box: NDArrayBool) -> NDArrayF64:
+def center_displacement(centers: NDArrayFloat, has_box: NDArrayBool, missing: float = 0.0) -> NDArrayF64:
     """Dynamic-flag measure: ``||c[m, 0] - c[m, k_old]||`` with ``k_old`` the oldest sweep having a box.
 
     Center displacement between the oldest sweep of the window where the instance has a box and the
@@ -367,9 +363,11 @@ def center_displacement(centers: NDArrayFloat, has_box: NDArrayBool) -> NDArrayF
 
     Args:
         centers: ``(M, K, 3)`` box centers (any one frame). has_box: ``(M, K)`` bool.
+        missing: the value where nothing can be measured: no keyframe box, or no box before it
+            (0, the dynamic rule's "does not move"; a display passes NaN).
 
     Returns:
-        ``(M,)`` float64 m; 0 for an instance with no box besides (or including) the keyframe's.
+        ``(M,)`` float64 m.
     """
     c = np.asarray(centers, dtype=np.float64)
     hb = np.asarray(has_box, dtype=bool)
@@ -377,9 +375,9 @@ def center_displacement(centers: NDArrayFloat, has_box: NDArrayBool) -> NDArrayF
     if m == 0:
         return np.zeros(0)
     oldest = k - 1 - np.argmax(hb[:, ::-1], axis=1)
-    ok = hb[:, 0] & hb.any(axis=1)
+    ok = hb[:, 0] & (oldest > 0)
     disp = np.linalg.norm(c[np.arange(m), 0] - c[np.arange(m), oldest], axis=1)
-    return np.where(ok, disp, 0.0)
+    return np.where(ok, disp, missing)
 
 
 def point_flows(points: NDArrayFloat, sweep_index: NDArrayInt, instance: NDArrayInt, motions: NDArrayFloat,
