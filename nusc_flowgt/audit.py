@@ -107,7 +107,7 @@ def class_code(class_name: str, category: str) -> int:
         return DETECTION_CLASSES.index(class_name)
     if category in IGNORE_CATEGORIES:
         return len(DETECTION_CLASSES) + IGNORE_CATEGORIES.index(category)
-    return BACKGROUND_CLASS - 1
+    return CLASS_NAMES.index(IGNORE_CLASS)                  # a category outside nuScenes v1.0
 
 
 class Motion(IntEnum):

@@ -111,12 +111,12 @@ def test_poses_instances_and_annotations_equal_devkit(nusc: Any, reader: BuildRe
         e_T_l[:3, 3] = cs["translation"]
         np.testing.assert_allclose(s.global_T_W, g_T_e @ e_T_l, atol=1e-9)
 
-        anns = [nusc.get("sample_annotation", a) for a in rec["anns"]]
-        anns = [a for a in anns if CATEGORY_TO_DETECTION.get(a["category_name"])]
+        anns = [nusc.get("sample_annotation", a) for a in rec["anns"]]     # every category is an instance
         a = len(anns)
         assert s.instance_annotated.tolist() == [True] * a + [False] * (len(s.instance_tokens) - a)
         assert s.instance_tokens[:a] == [x["instance_token"] for x in anns]
-        assert s.instance_class[:a] == [CATEGORY_TO_DETECTION[x["category_name"]] for x in anns]
+        assert s.instance_category[:a] == [x["category_name"] for x in anns]
+        assert s.instance_class[:a] == [CATEGORY_TO_DETECTION.get(x["category_name"], "ignore") for x in anns]
         assert s.num_lidar_pts[:a].tolist() == [x["num_lidar_pts"] for x in anns]
         for i, x in enumerate(anns):
             # velocity: devkit box_velocity rotated (never translated) into W
