@@ -90,7 +90,7 @@ def test_training_prints_progress_lines_off_a_terminal(capsys: pytest.CaptureFix
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     from flowdet.config import apply_overrides, tiny_config
     from flowdet.data import ListSource
-    from flowdet.synthetic import make_synthetic_sample
+    from _gt_samples import make_synthetic_sample
     from flowdet.train import train
 
     monkeypatch.setenv("FLOWGT_PROGRESS_SECONDS", "0")

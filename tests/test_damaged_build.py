@@ -27,7 +27,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny model trained for one step on in-memory samples (eval and predict only need a checkpoint)."""
     from flowdet.config import apply_overrides, tiny_config
     from flowdet.data import ListSource
-    from flowdet.synthetic import make_synthetic_sample
+    from _gt_samples import make_synthetic_sample
     from flowdet.train import train
 
     rng = np.random.default_rng(3)

@@ -32,7 +32,8 @@ _RANK = textwrap.dedent("""
     from flowdet.config import apply_overrides, tiny_config
     from flowdet.data import ListSource
     from flowdet.distributed import init_from_env, shutdown
-    from flowdet.synthetic import make_synthetic_sample
+    sys.path.insert(0, sys.argv[3])                  # tests/, the home of _gt_samples
+    from _gt_samples import make_synthetic_sample
 
     out, mode = Path(sys.argv[1]), sys.argv[2]
     ctx = init_from_env("cpu")
@@ -66,7 +67,8 @@ def _torchrun(tmp_path: Path, mode: str) -> None:
     script.write_text(_RANK)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-                           str(script), str(tmp_path), mode], capture_output=True, text=True, timeout=240, env=env)
+                           str(script), str(tmp_path), mode, str(Path(__file__).resolve().parent)],
+                          capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
 
 
@@ -181,7 +183,7 @@ def test_syncbatchnorm_conversion_keeps_checkpoints_and_outputs() -> None:
 
     from flowdet.config import tiny_config
     from flowdet.data import collate
-    from flowdet.synthetic import make_synthetic_sample
+    from _gt_samples import make_synthetic_sample
     from flowdet.train import build_model
 
     cfg = tiny_config()

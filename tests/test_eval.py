@@ -14,11 +14,11 @@ from nusc_flowgt.constants import DETECTION_CLASSES, Segment
 from nusc_flowgt.io import BuildReader
 
 from _build_support import cached_build
+from _gt_samples import make_synthetic_sample
 from flowdet.config import apply_overrides, tiny_config
 from flowdet.data import ListSource, collate
 from flowdet.evaluate import in_range_mask, run_model
 from flowdet.predict import load_run
-from flowdet.synthetic import make_synthetic_sample
 from flowdet.train import train
 
 

@@ -6,10 +6,12 @@ import math
 import numpy as np
 import pytest
 
+from nusc_flowgt.gtdb.boxes import points_in_box
+
+from _gt_samples import make_synthetic_sample
 from flowdet.augment import GlobalAug, apply_global_aug, augment_sample, transform_boxes
 from flowdet.config import DataConfig
 from flowdet.data import FlowDetDataset, ListSource, collate
-from flowdet.synthetic import make_synthetic_sample, points_in_boxes
 
 AUGS = [GlobalAug(), GlobalAug(flip_x=True), GlobalAug(flip_y=True), GlobalAug(True, True, 0.3, 1.04),
         GlobalAug(False, True, -math.pi / 8, 0.95), GlobalAug(True, False, 0.1, 1.05)]
@@ -33,13 +35,11 @@ def test_gt_rectified_points_land_in_augmented_keyframe_boxes(sample, aug: Globa
     assert out.motion_valid[inst, sweep].all()
     xyz = out.points[fg, :3].astype(np.float64)
     rect = _rectify(out.motions, inst, sweep, xyz)
-    inside = points_in_boxes(rect, out.boxes, margin=1e-3)
-    assert inside[np.arange(len(inst)), inst].all()
+    assert points_in_box(rect, out.boxes[inst], margin=1e-3).all()
     # and before rectification each sweep's points lie in that sweep's augmented box
     for k in np.unique(sweep):
         sel = sweep == k
-        ins = points_in_boxes(xyz[sel], out.boxes_sweep[:, k], margin=1e-3)
-        assert ins[np.arange(sel.sum()), inst[sel]].all()
+        assert points_in_box(xyz[sel], out.boxes_sweep[inst[sel], k], margin=1e-3).all()
     # flows are R p - p of the augmented transforms
     assert np.allclose(xyz + out.flow[fg], rect, atol=2e-4)
     # background flow stays 0
@@ -61,7 +61,8 @@ def test_motions_stay_rigid_and_conjugated(sample, aug: GlobalAug) -> None:  # t
 
 @pytest.mark.parametrize("aug", AUGS, ids=str)
 def test_velocity_matches_the_augmented_box_track(sample, aug: GlobalAug) -> None:  # type: ignore[no-untyped-def]
-    """The synthetic velocity is (c(t) - c(t - dt)) / dt; after augmentation the same holds."""
+    """The keyframe velocity (the build's centred difference of the neighbouring annotations, on
+    constant-velocity tracks) is (c(t) - c(t - dt)) / dt of the box track; after augmentation the same holds."""
     out = apply_global_aug(sample, aug)
     m = out.instance_annotated
     from_track = (out.boxes_sweep[m, 0, :3] - out.boxes_sweep[m, 1, :3]) / 0.05

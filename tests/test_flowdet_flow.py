@@ -11,6 +11,7 @@ import torch
 
 from nusc_flowgt.errors import FlowGTError
 
+from _gt_samples import make_synthetic_sample
 from flowdet.config import apply_overrides, cpu_config, load_config, tiny_config
 from flowdet.data import collate
 from flowdet.losses import FlowDetLoss
@@ -18,7 +19,6 @@ from flowdet.model import FlowDet
 from flowdet.model.object_head import make_local_groups
 from flowdet.model.pillars import BEVGrid, POINT_SCALE, scale_points
 from flowdet.model.rectify import BEVRectifier
-from flowdet.synthetic import make_synthetic_sample
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

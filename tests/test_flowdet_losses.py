@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from _gt_samples import make_synthetic_sample
 from flowdet.config import tiny_config
 from flowdet.data import collate
 from flowdet.geometry import quat_to_rotmat
@@ -14,7 +15,6 @@ from flowdet.losses import (FlowDetLoss, box_regression_loss, focal_heatmap_loss
                             rotation_frobenius, smooth_l1)
 from flowdet.model import FlowDet
 from flowdet.model.object_head import LocalGroups, ObjectPrediction
-from flowdet.synthetic import make_synthetic_sample
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

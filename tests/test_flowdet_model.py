@@ -8,6 +8,7 @@ import torch
 from nusc_flowgt.constants import DETECTION_CLASSES
 from nusc_flowgt.geometry import quat_to_rotmat as np_quat_to_rotmat
 
+from _gt_samples import make_synthetic_sample
 from flowdet.config import apply_overrides, tiny_config
 from flowdet.data import collate
 from flowdet.geometry import quat_to_rotmat
@@ -17,7 +18,6 @@ from flowdet.model.object_head import make_local_groups
 from flowdet.model.ops import segment_max, segment_mean
 from flowdet.model.pillars import BEVGrid, PillarFeatureNet
 from flowdet.model.point_head import bilinear_sample
-from flowdet.synthetic import make_synthetic_sample
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -14,11 +14,11 @@ from pyquaternion import Quaternion
 
 from nusc_flowgt.constants import DETECTION_CLASSES
 
+from _gt_samples import make_synthetic_sample
 from flowdet.config import apply_overrides, tiny_config
 from flowdet.data import ListSource, collate
 from flowdet.model import Detections
 from flowdet.predict import default_attribute, detections_to_nusc, load_run, predict
-from flowdet.synthetic import make_synthetic_sample
 from flowdet.train import train
 
 

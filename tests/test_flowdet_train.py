@@ -10,10 +10,10 @@ import torch
 
 from nusc_flowgt.errors import FlowGTError
 
+from _gt_samples import make_synthetic_sample
 from flowdet.config import apply_overrides, tiny_config
 from flowdet.data import ListSource, collate
 from flowdet.predict import load_run
-from flowdet.synthetic import make_synthetic_sample
 from flowdet.train import load_checkpoint, train
 
 

@@ -348,7 +348,8 @@ _TRAIN = """
     import flowdet.train as T
     from flowdet.config import apply_overrides, tiny_config
     from flowdet.data import ListSource
-    from flowdet.synthetic import make_synthetic_sample
+    sys.path.insert(0, args[2])                      # tests/, the home of _gt_samples
+    from _gt_samples import make_synthetic_sample
     rng = np.random.default_rng(4)
     src = ListSource([make_synthetic_sample(rng, token=f"t{i}", num_objects=3, num_background=800,
                                             points_per_sweep=20) for i in range(2)])
@@ -368,7 +369,7 @@ def _train_inputs() -> tuple[Any, Any]:
 
     from flowdet.config import apply_overrides, tiny_config
     from flowdet.data import ListSource
-    from flowdet.synthetic import make_synthetic_sample
+    from _gt_samples import make_synthetic_sample
 
     rng = np.random.default_rng(4)
     src = ListSource([make_synthetic_sample(rng, token=f"t{i}", num_objects=3, num_background=800,
@@ -388,7 +389,7 @@ def test_a_second_training_into_a_running_run_is_refused_and_the_first_finishes(
     from flowdet.train import load_checkpoint, train
 
     run = tmp_path / "run"
-    first = Paused(tmp_path, _TRAIN, str(run), "pause")
+    first = Paused(tmp_path, _TRAIN, str(run), "pause", str(Path(__file__).resolve().parent))
     first.wait_paused()
     before = tree_digest(run)
     for extra in ([], ["--resume"]):
@@ -410,7 +411,7 @@ def test_a_killed_training_resumes_at_once(tmp_path: Path) -> None:
     from flowdet.train import train
 
     run = tmp_path / "run"
-    first = Paused(tmp_path, _TRAIN, str(run), "kill")
+    first = Paused(tmp_path, _TRAIN, str(run), "kill", str(Path(__file__).resolve().parent))
     assert first.wait() == -signal.SIGKILL, first.stderr[-3000:]
     assert (run / LOCK_NAME).is_file() and (run / "last.pt").is_file()
     cfg, src = _train_inputs()

@@ -14,7 +14,7 @@ from nusc_flowgt.render import (figure_size, heading_spread, instance_displaceme
 from nusc_flowgt.sample import Sample
 
 from _build_support import cached_build
-from flowdet.synthetic import make_synthetic_sample   # numpy only (no torch)
+from _gt_samples import make_synthetic_sample   # numpy only (no torch)
 
 
 def _sample() -> Sample:
