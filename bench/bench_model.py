@@ -24,7 +24,7 @@ The synthetic dataroot and its build are made once under ``--work`` (default ``b
 Usage::
 
     .venv/bin/python bench/bench_model.py [--device cpu|cuda] [--reps 5] [--loader-samples 6] [--threads N]
-        [--step-config cpu] [--step-reps 5] [--skip-second | --only-second]
+        [--step-config cpu] [--step-reps 5] [--skip-second | --only-second] [--clock wall|cpu]
 """
 from __future__ import annotations
 
@@ -64,6 +64,17 @@ def ensure_build(work: Path, scenes: int, duration: float) -> tuple[Path, Path]:
     return root, out
 
 
+#: the clock of the model timings: wall time (``--clock wall``, default) or this process's CPU time
+#: (``--clock cpu``: all its threads together; on a machine shared with other jobs it counts only the
+#: time the measured code really ran, so use it with ``--threads 1``).
+_CLOCK: dict[str, Any] = {"fn": time.perf_counter}
+
+
+def clock() -> float:
+    """Seconds on the selected clock (see :data:`_CLOCK`)."""
+    return _CLOCK["fn"]()
+
+
 def sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -93,11 +104,11 @@ def _alternate_latency(models: dict[str, FlowDet], batch: Any, device: torch.dev
         for i in range(reps + 1):
             for key, model in models.items():
                 sync(device)
-                t0 = time.perf_counter()
+                t0 = clock()
                 model.detect(model(batch))
                 sync(device)
                 if i:  # the first round warms up allocators and kernels
-                    times[key].append(time.perf_counter() - t0)
+                    times[key].append(clock() - t0)
     res: dict[str, Any] = {k: {"median_s": statistics.median(v), "min_s": min(v), "reps": reps,
                                "params": sum(p.numel() for p in models[k].parameters())}
                            for k, v in times.items()}
@@ -143,14 +154,14 @@ def _alternate_steps(runs: dict[str, tuple[FlowDet, FlowDetLoss, torch.optim.Opt
     for i in range(reps + 1):
         for key, (model, crit, opt) in runs.items():
             sync(device)
-            t0 = time.perf_counter()
+            t0 = clock()
             loss, _ = crit(model, model(batch), batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             sync(device)
             if i:
-                times[key].append(time.perf_counter() - t0)
+                times[key].append(clock() - t0)
     res: dict[str, Any] = {k: {"median_s": statistics.median(v), "min_s": min(v), "reps": reps}
                            for k, v in times.items()}
     res["ratio_median"] = res[num]["median_s"] / res[den]["median_s"]
@@ -181,10 +192,10 @@ def sparse_vs_dense(cfg_name: str, batch: Any, device: torch.device, reps: int, 
     torch.manual_seed(0)
     conv = SubMConv3d(channels, channels).to(device)
     sync(device)
-    t0 = time.perf_counter()
+    t0 = clock()
     submanifold_rulebook(x, conv.kernel)
     sync(device)
-    rulebook_s = time.perf_counter() - t0
+    rulebook_s = clock() - t0
     conv(x)                                               # builds and caches the rulebook
     dense = x.dense().detach().requires_grad_(True)
     weight = conv.dense_weight().detach().requires_grad_(True)
@@ -196,7 +207,7 @@ def sparse_vs_dense(cfg_name: str, batch: Any, device: torch.device, reps: int, 
     for i in range(reps + 1):
         for key, fn in runs.items():
             sync(device)
-            t0 = time.perf_counter()
+            t0 = clock()
             if key.endswith("fwd"):
                 with torch.no_grad():
                     fn()
@@ -204,7 +215,7 @@ def sparse_vs_dense(cfg_name: str, batch: Any, device: torch.device, reps: int, 
                 fn()
             sync(device)
             if i:
-                times[key].append(time.perf_counter() - t0)
+                times[key].append(clock() - t0)
     med = {k: statistics.median(v) for k, v in times.items()}
     nz, ny, nx = grid.shape
     return {"config": cfg_name, "voxels": int(x.features.shape[0]), "grid": [nz, ny, nx],
@@ -261,10 +272,15 @@ def main() -> None:
     ap.add_argument("--skip-second", action="store_true", help="no SECOND measurements")
     ap.add_argument("--only-second", action="store_true", help="only the SECOND measurements")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="model timings in wall seconds or in this process's CPU seconds (cpu: for a machine "
+                         "shared with other jobs, with --threads 1)")
     ap.add_argument("--set", action="append", default=[], help="config override for both models (repeatable)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.clock == "cpu":
+        _CLOCK["fn"] = time.process_time
     device = torch.device(args.device)
     root, out = ensure_build(args.work, args.scenes, args.duration)
     src = BuildSource(out)
@@ -273,7 +289,7 @@ def main() -> None:
     sweeps = BuildReader(out).infos(src.split).column("num_sweeps").to_pylist()
     full = sweeps.index(max(sweeps))                 # a sample with the whole 10-sweep window
     batch = collate([src.read(full)])
-    report: dict[str, Any] = {"device": str(device), "torch_threads": torch.get_num_threads(),
+    report: dict[str, Any] = {"device": str(device), "torch_threads": torch.get_num_threads(), "clock": args.clock,
                               "loadavg_start": os.getloadavg()[0], "points": int(batch.points.shape[0])}
     second = sweeps.index(max(sweeps), full + 1) if sweeps.count(max(sweeps)) > 1 else full
     pair = collate([src.read(full), src.read(second)])
