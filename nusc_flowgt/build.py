@@ -40,10 +40,13 @@ from nusc_flowgt.constants import PCD_BIN_POINT_BYTES
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.executor import ExecutorConfig, emit, run_tasks
 from nusc_flowgt.geometry import matmul
-from nusc_flowgt.gt import GTConfig, PackedTracks, SweepBoxes, plan_sample_gt
+from nusc_flowgt.gt import GTConfig, PackedTracks, SweepBoxes, plan_sample_gt, time_lag_seconds
 from nusc_flowgt.gt._kernels import sweep_to_W
-from nusc_flowgt.io import (ShardCodec, ShardWriter, prefetch, read_pcd_bin, read_shard_index, remove_path,
-                            time_lag_seconds, write_atomic, write_parquet_atomic)
+from nusc_flowgt.io.codec import ShardCodec
+from nusc_flowgt.io.durable import remove_path, write_atomic, write_parquet_atomic
+from nusc_flowgt.io.pcd import prefetch, read_pcd_bin
+from nusc_flowgt.io.shard_reader import read_shard_index
+from nusc_flowgt.io.shard_writer import ShardWriter
 from nusc_flowgt.lock import LOCK_NAME, FolderLock, busy_hint
 from nusc_flowgt.plan import SamplePlan, ScenePlan, make_plans, version_splits
 from nusc_flowgt.schema import (BUILD_FORMAT, DIGEST, MANIFEST_NAME, SCHEMA_VERSION, array_shape, canonical_json,

@@ -194,7 +194,7 @@ def test_stored_zip_reads_back_with_zipfile_and_unzip_also_with_zip64_records(
     import zipfile
     import zlib
 
-    import nusc_flowgt.io as nio
+    import nusc_flowgt.io.zipstore as nio
 
     if zip64:  # lower the thresholds so that offsets, the directory and the entry count all need zip64
         monkeypatch.setattr(nio, "_ZIP64_LIMIT", 200)
@@ -268,7 +268,7 @@ def test_a_shard_is_synced_behind_its_writes(tmp_path: Path, monkeypatch: pytest
     import os
     import threading
 
-    import nusc_flowgt.io as io
+    import nusc_flowgt.io.durable as io
 
     events: list[tuple[str, str]] = []             # (call, thread name) in order
     real_datasync, real_fsync = os.fdatasync, os.fsync

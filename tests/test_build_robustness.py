@@ -337,7 +337,7 @@ def test_a_disk_error_while_a_shard_is_synced_stops_the_build_clearly(tmp_path: 
     # and a rerun with --resume gives the uninterrupted build.
     import errno
 
-    import nusc_flowgt.io as io_mod
+    import nusc_flowgt.io.durable as io_mod
 
     real = os.fsync
     failed: list[int] = []

@@ -27,10 +27,12 @@ from nusc_flowgt.gt.labels import (
     plan_sample_gt,
     point_flows,
     rectification_transforms,
+    time_lag_seconds,
 )
 
 __all__ = [
     "INTERP_METHODS", "OUTSIDE_POLICIES", "GTConfig", "LabelPlan", "PackedTracks", "SampleGT", "SweepBoxes", "Track",
     "assign_points_to_boxes", "boxes_at_times", "center_displacement", "center_tangents",
     "check_interp_options", "compute_sample_gt", "plan_sample_gt", "point_flows", "rectification_transforms",
+    "time_lag_seconds",
 ]

@@ -467,6 +467,11 @@ def _label_outputs(n: int, out: tuple[np.ndarray, np.ndarray, np.ndarray, np.nda
     return out
 
 
+def time_lag_seconds(t_keyframe_us: int, t_sweeps_us: NDArrayInt) -> NDArrayF32:
+    """``(S,)`` float32 ``(t_keyframe - t_sweep) * 1e-6`` seconds, computed in float64 (docs/design.md section 2)."""
+    return ((int(t_keyframe_us) - np.asarray(t_sweeps_us, dtype=np.int64)) * 1e-6).astype(np.float32)
+
+
 @dataclass(frozen=True)
 class LabelPlan:
     """What labelling one keyframe sample's points needs, from its boxes alone (:func:`plan_sample_gt`):
