@@ -17,7 +17,7 @@ from flowdet.model import FlowDet
 from flowdet.model.pillars import scale_points
 from flowdet.model.voxel import MeanVFE, VoxelGrid, voxelize
 from flowdet.predict import load_run
-from flowdet.synthetic import make_synthetic_sample
+from _gt_samples import make_synthetic_sample  # tests/ is on sys.path under pytest
 from flowdet.train import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
