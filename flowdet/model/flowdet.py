@@ -4,7 +4,8 @@
 
     points (P, 5) --PillarFeatureNet--> canvas (B, C_pfn, ny, nx) --SECONDFPN--> I0 (B, C, H, W)
        (model.backbone="second": --SECONDEncoder (mean VFE, 3D sparse convs, height compression)-->
-        canvas (B, C_out * D, ny / 8, nx / 8) over the voxel grid, see :mod:`flowdet.model.second`)
+        canvas (B, C_out * D, ny_v / S, nx_v / S) over the voxel grid, S the product of the sparse
+        xy strides, 8 in SECOND's layout; see :mod:`flowdet.model.second`)
     corrector:  I0 + points --PointHead--> f_i (P, C_p), seg logits (P, 3), offsets o (P, 3)
                 [train] f_i + GT groups --ObjectHead--> (t, q) per (instance, sweep)
                 I0 + f_i at the corrected cloud (p + o for predicted-dynamic points, p for the
