@@ -7,7 +7,7 @@ returned :class:`~nusc_flowgt.sample.Sample` (instance, segment, flow, flow_vali
 motion_valid, boxes, boxes_sweep, box_source, dynamic flags) is what
 :func:`nusc_flowgt.gt.labels.compute_sample_gt` gives for those points and tracks with the build's
 default :class:`~nusc_flowgt.gt.labels.GTConfig`; the time lags are
-:func:`nusc_flowgt.io.time_lag_seconds` and the keyframe velocity is the devkit's ``box_velocity`` rule
+:func:`nusc_flowgt.gt.labels.time_lag_seconds` and the keyframe velocity is the devkit's ``box_velocity`` rule
 (:func:`nusc_flowgt.plan.annotation_velocity`) rotated to W as the build's infos do. The Sample is
 assembled field by field as :meth:`nusc_flowgt.io.BuildReader.read` assembles a stored one, so a test
 on it runs on GT a build would store.
@@ -27,9 +27,8 @@ from collections.abc import Callable
 import numpy as np
 
 from nusc_flowgt.geometry import make_transform, matmul, quat_to_rotmat, rotmat_to_quat
-from nusc_flowgt.gt import GTConfig, Track, compute_sample_gt
+from nusc_flowgt.gt import GTConfig, Track, compute_sample_gt, time_lag_seconds
 from nusc_flowgt.gtdb.boxes import bev_overlap, rotz
-from nusc_flowgt.io import time_lag_seconds
 from nusc_flowgt.plan import annotation_velocity
 from nusc_flowgt.sample import Sample
 
