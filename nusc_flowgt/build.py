@@ -41,7 +41,6 @@ from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.executor import ExecutorConfig, emit, run_tasks
 from nusc_flowgt.geometry import matmul
 from nusc_flowgt.gt import GTConfig, PackedTracks, SweepBoxes, plan_sample_gt, time_lag_seconds
-from nusc_flowgt.gt._kernels import sweep_to_W
 from nusc_flowgt.io.codec import ShardCodec
 from nusc_flowgt.io.durable import remove_path, write_atomic, write_parquet_atomic
 from nusc_flowgt.io.pcd import prefetch, read_pcd_bin
@@ -265,7 +264,7 @@ class WorkBuffers:
         return self._raw
 
     def entries(self, rows: int) -> npt.NDArray[np.int32]:
-        """``(>= rows,)`` int32 for the cell entries of one sweep (:func:`~nusc_flowgt.gt._kernels.sweep_to_W`;
+        """``(>= rows,)`` int32 for the cell entries of one sweep (:meth:`~nusc_flowgt.gt.LabelPlan.label_sweep`;
         contents undefined)."""
         if self._entries.shape[0] < rows:
             self._entries = np.empty(rows, dtype=np.int32)
@@ -320,10 +319,9 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
         raw = read_pcd_bin(path, raw_buf)
         if raw.shape[0] != n_rows:
             raise FlowGTError(f"{path} changed size while the build was reading it; rerun with --resume")
-        kept = sweep_to_W(raw, rot32[k], trans32[k], bool(identity[k]), *labeler.sweep_cells(k), xyz[start:],
-                          intensity[start:], entries)
+        kept = labeler.label_sweep(k, raw, rot32[k], trans32[k], bool(identity[k]), xyz[start:], intensity[start:],
+                                   entries, tuple(a[start:] for a in labels), box_points)
         end = start + kept
-        labeler.label_into(xyz[start:end], entries[:kept], tuple(a[start:end] for a in labels), box_points)
         sweep_index[start:end] = k
         counts.append(kept)
         start = end

@@ -43,7 +43,7 @@ import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -218,7 +218,9 @@ def assign_points_to_boxes(points: NDArrayFloat, group: NDArrayInt, centers: NDA
     grid, box_id = _box_grid(centers, rotations, half_extents, valid, margin,
                              margin if margin_below is None else margin_below, np.repeat(np.arange(m, dtype=np.int32), g_count).reshape(m, g_count))
     if grid is not None and n:
-        _kernels.member_boxes(pts, grp, *grid.kernel_args, box_id, out)
+        a = grid.kernel_args
+        _kernels.member_boxes(pts, grp, a.grid, a.ny, a.group_offset, a.cell_box, a.multi_start, a.multi_box, a.box,
+                              a.margin, a.margin_below, a.tie, box_id, out)
     return out
 
 
@@ -323,11 +325,50 @@ class _BoxGrid:
                    multi_start=multi_start, multi_box=multi_box, box=box, margin=margin, margin_below=margin_below)
 
     @functools.cached_property
-    def kernel_args(self) -> tuple[object, ...]:
-        """The grid arguments of :func:`~nusc_flowgt.gt._kernels.member_boxes` (``grid`` .. ``tie``), made once."""
-        return (np.array([self.x0, self.y0, self.cell, self.nx + 1, self.ny + 1], dtype=np.float64), self.ny,
-                self.group_offset, self.cell_box, self.multi_start, self.multi_box, self.box, self.margin,
-                self.margin_below, TIE_TOLERANCE_M)
+    def kernel_args(self) -> GridKernelArgs:
+        """The grid as the kernels take it (:class:`GridKernelArgs`), made once."""
+        return GridKernelArgs(
+            grid=np.array([self.x0, self.y0, self.cell, self.nx + 1, self.ny + 1], dtype=np.float64), ny=self.ny,
+            group_offset=self.group_offset, cell_box=self.cell_box, multi_start=self.multi_start,
+            multi_box=self.multi_box, box=self.box, margin=self.margin, margin_below=self.margin_below,
+            tie=TIE_TOLERANCE_M)
+
+
+class GridKernelArgs(NamedTuple):
+    """A :class:`_BoxGrid` as the compiled kernels take it (the arguments ``grid`` .. ``tie`` of
+    :func:`~nusc_flowgt.gt._kernels.member_boxes`; each kernel is passed the fields it reads by name).
+
+    Attributes:
+        grid: ``(5,)`` float64 ``x0, y0, cell, nx + 1, ny + 1``. ny: cells along y.
+        group_offset: ``(256,)`` int64 first cell key of each group. cell_box: ``((G + 1) * cells,)`` int32.
+        multi_start: ``(J + 1,)`` int32. multi_box: ``(pairs,)`` int32. box: ``(B, 16)`` float64 (W frame).
+        margin, margin_below: m. tie: m, :data:`TIE_TOLERANCE_M`.
+    """
+
+    grid: NDArrayF64
+    ny: int
+    group_offset: npt.NDArray[np.int64]
+    cell_box: NDArrayI32
+    multi_start: NDArrayI32
+    multi_box: NDArrayI32
+    box: NDArrayF64
+    margin: float
+    margin_below: float
+    tie: float
+
+
+class SweepCells(NamedTuple):
+    """The cell table of one sweep's group, as :func:`~nusc_flowgt.gt._kernels.sweep_to_W` takes it.
+
+    Attributes:
+        grid: ``(5,)`` float64 ``x0, y0, cell, nx + 1, ny + 1``. ny: cells along y.
+        key0: the first cell key of the sweep's group. cell_box: ``(keys,)`` int32 candidates per key.
+    """
+
+    grid: NDArrayF64
+    ny: int
+    key0: int
+    cell_box: NDArrayI32
 
 
 def rectification_transforms(W_T_O: NDArrayFloat, valid: NDArrayBool) -> NDArrayF64:
@@ -478,8 +519,7 @@ class LabelPlan:
     its per-instance ground truth and the prefilter grid and flow table of the per-point pass.
 
     A build makes it before reading the sample's sweeps; for each sweep it looks up the points' cell
-    entries while it moves them to W (:meth:`sweep_cells`, :func:`~nusc_flowgt.gt._kernels.sweep_to_W`)
-    and labels them (:meth:`label_into`); then :meth:`result`. :meth:`label` does all of it for points
+    entries while it moves them to W and labels them (:meth:`label_sweep`); then :meth:`result`. :meth:`label` does all of it for points
     already in W.
 
     Attributes:
@@ -506,13 +546,40 @@ class LabelPlan:
     table: NDArrayF32
     flat_valid: NDArrayBool
 
-    def sweep_cells(self, k: int) -> tuple[NDArrayF64, int, int, NDArrayI32]:
-        """``grid, ny, key0, cell_box`` of sweep ``k`` for :func:`~nusc_flowgt.gt._kernels.sweep_to_W`
-        (a one-cell empty grid when there is no box: every entry -1)."""
+    def sweep_cells(self, k: int) -> SweepCells:
+        """The cell table of sweep ``k`` for :func:`~nusc_flowgt.gt._kernels.sweep_to_W` (a one-cell
+        empty grid when there is no box: every entry -1)."""
         if self.grid is None:
-            return _EMPTY_GRID, 0, 0, _EMPTY_CELLS
+            return _EMPTY_SWEEP_CELLS
         g = self.grid
-        return g.kernel_args[0], g.ny, int(g.group_offset[k]), g.cell_box
+        return SweepCells(grid=g.kernel_args.grid, ny=g.ny, key0=int(g.group_offset[k]), cell_box=g.cell_box)
+
+    def label_sweep(self, k: int, raw: NDArrayF32, W_R_sweep: NDArrayF32, W_t_sweep: NDArrayF32, identity: bool,
+                    xyz: NDArrayF32, intensity: NDArrayF32, entries: NDArrayI32,
+                    out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], box_points: npt.NDArray[np.int64]
+                    ) -> int:
+        """Move sweep ``k``'s rows to W, dropping non-finite rows, and label the kept points, while they
+        are in the CPU cache (:func:`~nusc_flowgt.gt._kernels.sweep_to_W`, then :meth:`label_into`).
+
+        Args:
+            k: the sweep's index in the window (0 = keyframe).
+            raw: ``(n, 5)`` float32 ``.pcd.bin`` rows in the sweep's sensor frame, C-contiguous.
+            W_R_sweep: ``(3, 3)`` float32. W_t_sweep: ``(3,)`` float32. identity: whether ``W_T_sweep``
+                is exactly the identity (the coordinates are then copied unchanged).
+            xyz: ``(>= n, 3)`` float32 and intensity: ``(>= n,)`` float32, the rows in W, written
+                (rows ``0 .. kept - 1``). entries: ``(>= n,)`` int32 work array (contents undefined).
+            out: ``instance, segment, flow, flow_valid``, each with ``>= n`` rows, as ``out`` of
+                :func:`compute_sample_gt`; rows ``0 .. kept - 1`` written.
+            box_points: from :meth:`new_counts`, incremented by the points of each box.
+
+        Returns:
+            ``kept``, the number of rows kept (finite ``x, y, z`` and intensity).
+        """
+        c = self.sweep_cells(k)
+        kept = _kernels.sweep_to_W(raw, W_R_sweep, W_t_sweep, identity, c.grid, c.ny, c.key0, c.cell_box, xyz,
+                                   intensity, entries)
+        self.label_into(xyz[:kept], entries[:kept], tuple(a[:kept] for a in out), box_points)
+        return kept
 
     def label(self, points_W: NDArrayFloat, sweep_index: NDArrayInt,
               out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> SampleGT:
@@ -535,7 +602,9 @@ class LabelPlan:
         kpts = _kernel_points(pts)
         entries = np.full(n, -1, dtype=np.int32)
         if self.grid is not None and n:
-            _kernels.cell_entries(kpts, _kernel_groups(sweep, self.motion_valid.shape[1]), *self.grid.kernel_args[:4], entries)
+            a = self.grid.kernel_args
+            _kernels.cell_entries(kpts, _kernel_groups(sweep, self.motion_valid.shape[1]), a.grid, a.ny,
+                                  a.group_offset, a.cell_box, entries)
         box_points = self.new_counts()
         self.label_into(kpts, entries, labels, box_points)
         return self.result(labels, box_points)
@@ -562,7 +631,9 @@ class LabelPlan:
         if self.grid is None:                                             # every point is background
             _kernels.background_into(instance, segment, flow, flow_valid)
             return
-        _kernels.labels_from_entries(points, entries, *self.grid.kernel_args[4:], self.box_id, self.instance_of,
+        a = self.grid.kernel_args
+        _kernels.labels_from_entries(points, entries, a.multi_start, a.multi_box, a.box, a.margin, a.margin_below,
+                                     a.tie, self.box_id, self.instance_of,
                                      self.segment_of, self.table, self.flat_valid, instance, segment, flow, flow_valid,
                                      box_points)
 
@@ -582,8 +653,8 @@ class LabelPlan:
 
 #: :meth:`LabelPlan.sweep_cells` without boxes: ``x0, y0, cell, nx + 1, ny + 1`` of a grid with
 #: ``nx = ny = 0`` (its border cells only, keys 0 .. 3) and its cell table, all empty.
-_EMPTY_GRID: Final[NDArrayF64] = np.array([0.0, 0.0, 1.0, 1.0, 1.0])
-_EMPTY_CELLS: Final[NDArrayI32] = np.full(4, -1, dtype=np.int32)
+_EMPTY_SWEEP_CELLS: Final[SweepCells] = SweepCells(grid=np.array([0.0, 0.0, 1.0, 1.0, 1.0]), ny=0, key0=0,
+                                                    cell_box=np.full(4, -1, dtype=np.int32))
 
 
 def plan_sample_gt(sweep_times_us: NDArrayInt, global_T_W: NDArrayFloat,
