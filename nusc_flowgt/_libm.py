@@ -17,7 +17,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-NDArrayF64 = npt.NDArray[np.float64]
+from nusc_flowgt._types import NDArrayF64
 
 
 @numba.njit(cache=True, nogil=True)

@@ -64,15 +64,12 @@ from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
-import numpy.typing as npt
 
-from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayInt
+from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayI64, NDArrayInt, NDArrayStr
 from nusc_flowgt.constants import DETECTION_CLASSES, IGNORE_CATEGORIES, IGNORE_CLASS, Segment, detection_class
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import inv_transform, transform_from_pose
 from nusc_flowgt.sample import Sample
-
-NDArrayStr = npt.NDArray[np.str_]
 
 #: Folder of the truth sidecar inside a synthetic dataroot.
 TRUTH_DIR: Final[str] = "synthetic_truth"
@@ -221,7 +218,8 @@ def true_rectifications(global_T_object: NDArrayF64, rows: NDArrayInt, global_T_
     g = np.asarray(global_T_object, dtype=np.float64)[np.asarray(rows, dtype=np.int64)]   # (S, M, 4, 4)
     W_T_g = inv_transform(np.asarray(global_T_W, dtype=np.float64))
     W_T_O = np.swapaxes(W_T_g @ g, 0, 1)                                                # (M, S, 4, 4)
-    return W_T_O[:, :1] @ inv_transform(W_T_O)
+    result: NDArrayF64 = W_T_O[:, :1] @ inv_transform(W_T_O)
+    return result
 
 
 def classify_motion(velocity: NDArrayF64, yaw_rate: NDArrayF64, speed_tol: float = SPEED_TOL,
@@ -268,7 +266,7 @@ class PointTruth:
     instance_ok: NDArrayBool
 
 
-def _window_point_objects(truth: SceneTruth, rows: Sequence[int], counts: Sequence[int],
+def _window_point_objects(truth: SceneTruth, rows: Sequence[int] | NDArrayInt, counts: Sequence[int],
                           paths: Sequence[str], dataroot: Path | None) -> NDArrayInt:
     """Truth object of every point of the window, in the build's order (sweep 0 first, file order)."""
     parts = []
@@ -401,8 +399,8 @@ class AuditAccumulator:
 
     stats: NDArrayF64 = field(default_factory=lambda: np.zeros((N_KEYS, _N_STATS)))
     max_err: NDArrayF64 = field(default_factory=lambda: np.zeros(N_KEYS))
-    hist: NDArrayInt = field(default_factory=lambda: np.zeros((N_KEYS, N_HIST_BINS), dtype=np.int64))
-    fg_matrix: NDArrayInt = field(default_factory=lambda: np.zeros((_N_CLS, _N_CLS), dtype=np.int64))
+    hist: NDArrayI64 = field(default_factory=lambda: np.zeros((N_KEYS, N_HIST_BINS), dtype=np.int64))
+    fg_matrix: NDArrayI64 = field(default_factory=lambda: np.zeros((_N_CLS, _N_CLS), dtype=np.int64))
     samples: int = 0
 
     def add(self, sample: Sample, truth: PointTruth) -> None:

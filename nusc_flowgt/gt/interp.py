@@ -35,14 +35,11 @@ from dataclasses import dataclass
 from typing import Final, NamedTuple, Sequence
 
 import numpy as np
-import numpy.typing as npt
 
-from nusc_flowgt._types import NDArrayF64, NDArrayU8
+from nusc_flowgt._types import NDArrayF64, NDArrayI64, NDArrayU8
 from nusc_flowgt.constants import BoxSource
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import slerp
-
-NDArrayI64 = npt.NDArray[np.int64]
 
 #: Interpolators accepted by :func:`boxes_at_times` (``--interp``).
 INTERP_METHODS: Final[tuple[str, ...]] = ("linear", "cubic")
@@ -251,7 +248,8 @@ def hermite(p0: NDArrayF64, p1: NDArrayF64, m0: NDArrayF64, m1: NDArrayF64, a: N
     """
     a = np.asarray(a, dtype=np.float64)[:, None]
     a2, a3 = a * a, a * a * a
-    return ((2 * a3 - 3 * a2 + 1) * p0 + (a3 - 2 * a2 + a) * m0 + (-2 * a3 + 3 * a2) * p1 + (a3 - a2) * m1)
+    result: NDArrayF64 = ((2 * a3 - 3 * a2 + 1) * p0 + (a3 - 2 * a2 + a) * m0 + (-2 * a3 + 3 * a2) * p1 + (a3 - a2) * m1)
+    return result
 
 
 def center_tangents(times_us: NDArrayI64, centers: NDArrayF64) -> NDArrayF64:
@@ -276,4 +274,5 @@ def center_tangents(times_us: NDArrayI64, centers: NDArrayF64) -> NDArrayF64:
         v = (c[1] - c[0]) / (t[1] - t[0])
         return np.stack([v, v])
     # numpy's second-order non-uniform gradient is exactly the three-point parabola derivative.
-    return np.gradient(c, t, axis=0, edge_order=2)
+    result: NDArrayF64 = np.gradient(c, t, axis=0, edge_order=2)
+    return result
