@@ -199,7 +199,8 @@ def slerp(q0: NDArrayFloat, q1: NDArrayFloat, amount: NDArrayFloat) -> NDArrayF6
     w0 = np.where(small, 1.0 - a, sin((1.0 - a) * theta) / safe)
     w1 = np.where(small, a, sin(a * theta) / safe)
     q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    result: NDArrayF64 = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return result
 
 
 def box_corners_bev(boxes: NDArrayFloat) -> NDArrayF64:
@@ -212,4 +213,5 @@ def box_corners_bev(boxes: NDArrayFloat) -> NDArrayF64:
     x = local[..., 0] * c[:, None] - local[..., 1] * s[:, None] + b[:, None, 0]
     y = local[..., 0] * s[:, None] + local[..., 1] * c[:, None] + b[:, None, 1]
     corners = np.stack([x, y], axis=-1)
-    return corners[:, [3, 0, 1, 2]]  # start at (+l, -w): CCW order
+    result: NDArrayF64 = corners[:, [3, 0, 1, 2]]  # start at (+l, -w): CCW order
+    return result

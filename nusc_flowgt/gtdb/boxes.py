@@ -76,7 +76,8 @@ def bev_overlap(a: NDArrayFloat, b: NDArrayFloat, margin: float = 0.0) -> NDArra
     sep |= np.abs(d[..., 0] * cb + d[..., 1] * sb) > hlb + hla * cab + hwa * sab     # axis x_b
     sep |= np.abs(-d[..., 0] * sb + d[..., 1] * cb) > hwb + hla * sab + hwa * cab    # axis y_b
     valid = np.isfinite(a).all(axis=-1) & np.isfinite(b).all(axis=-1)
-    return ~sep & valid
+    result: NDArrayBool = ~sep & valid
+    return result
 
 
 def points_in_box(points: NDArrayFloat, box: NDArrayFloat, margin: float = 0.0,
@@ -95,5 +96,6 @@ def points_in_box(points: NDArrayFloat, box: NDArrayFloat, margin: float = 0.0,
     ly = -d[:, 0] * s + d[:, 1] * c
     below = margin if margin_below is None else margin_below
     with np.errstate(invalid="ignore"):
-        return ((np.abs(lx) <= b[..., 4] / 2 + margin) & (np.abs(ly) <= b[..., 3] / 2 + margin)
-                & (d[:, 2] <= b[..., 5] / 2 + margin) & (-d[:, 2] <= b[..., 5] / 2 + below))
+        result: NDArrayBool = ((np.abs(lx) <= b[..., 4] / 2 + margin) & (np.abs(ly) <= b[..., 3] / 2 + margin)
+                               & (d[:, 2] <= b[..., 5] / 2 + margin) & (-d[:, 2] <= b[..., 5] / 2 + below))
+        return result

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nusc_flowgt._types import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayInt, NDArrayU8
+from nusc_flowgt._types import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayInt, NDArrayStr, NDArrayU8
 from nusc_flowgt.constants import DETECTION_CLASSES
 from nusc_flowgt.geometry import inv_transform, matmul
 from nusc_flowgt.gt import center_displacement
@@ -46,12 +46,12 @@ class EntryBatch:
     float32, ``time_lag`` ``(P,)`` float32 s, ``sweep_index`` ``(P,)`` uint8, ``flow_valid`` ``(P,)`` bool.
     """
 
-    sample_token: np.ndarray
-    scene: np.ndarray
-    instance_token: np.ndarray
-    class_name: np.ndarray
-    category: np.ndarray
-    attribute: np.ndarray
+    sample_token: NDArrayStr
+    scene: NDArrayStr
+    instance_token: NDArrayStr
+    class_name: NDArrayStr
+    category: NDArrayStr
+    attribute: NDArrayStr
     instance_index: NDArrayInt
     num_lidar_pts: NDArrayInt
     dynamic: NDArrayBool
@@ -172,7 +172,7 @@ def extract_entries(sample: Sample, min_points: int = 5) -> EntryBatch:
     box_rel[~np.isfinite(box_rel).all(axis=-1)] = np.nan
     vel = matmul(rot_bw, np.asarray(sample.velocity, np.float64)[ids, :, None])[..., 0]
 
-    def strs(values: list[str]) -> np.ndarray:
+    def strs(values: list[str]) -> NDArrayStr:
         return np.array([values[i] for i in ids], dtype=np.str_)
 
     return EntryBatch(

@@ -35,7 +35,7 @@ from typing import Mapping
 
 import numpy as np
 
-from nusc_flowgt._types import NDArrayF64, NDArrayInt
+from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayInt
 from nusc_flowgt.constants import DETECTION_CLASSES, BoxSource, Segment
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import inv_transform, make_transform
@@ -182,8 +182,8 @@ class SequenceGTSampler:
             return sample.replace(pasted=pasted_flag.copy())
         return self._paste(sample, ids[acc], W_T_B[acc], traj[acc], has[acc], k_eff, pasted_flag)
 
-    def _paste(self, sample: Sample, ids: NDArrayInt, W_T_B: NDArrayF64, traj: NDArrayF64, has: np.ndarray,
-               k_eff: int, pasted_flag: np.ndarray) -> Sample:
+    def _paste(self, sample: Sample, ids: NDArrayInt, W_T_B: NDArrayF64, traj: NDArrayF64, has: NDArrayBool,
+               k_eff: int, pasted_flag: NDArrayBool) -> Sample:
         m, k_s = len(sample.instance_tokens), sample.nsweeps
         e = self.db.batch(ids, max_sweeps=0)                 # per-entry fields only
         views = [self.db.points(int(i), max_sweeps=k_eff) for i in ids]   # points: views, no copy

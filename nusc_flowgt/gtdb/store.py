@@ -19,14 +19,14 @@ import mmap
 import os
 import zipfile
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence, cast
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from nusc_flowgt import __version__
-from nusc_flowgt._types import NDArrayInt
+from nusc_flowgt._types import NDArrayAny, NDArrayBool, NDArrayF32, NDArrayInt, NDArrayU8
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.gtdb.entries import EntryBatch
 from nusc_flowgt.io import (DAMAGED_FILE_ERRORS, ZipZarrWriter, remove_path, write_atomic, write_parquet_atomic,
@@ -68,7 +68,7 @@ def index_arrow_schema(nsweeps: int) -> pa.Schema:
     return pa.schema(fields, metadata={b"flowgt_schema_version": SCHEMA_VERSION.encode()})
 
 
-def _fixed_list(values: np.ndarray, typ: pa.DataType) -> pa.Array:
+def _fixed_list(values: NDArrayAny, typ: pa.DataType) -> pa.Array:
     """A (nested) fixed-size-list Arrow array of ``typ`` from an ``(E, ...)`` numpy array."""
     if not pa.types.is_fixed_size_list(typ):
         return pa.array(values, type=typ)
@@ -96,7 +96,7 @@ def batch_to_table(batch: EntryBatch, point_offset: NDArrayInt, nsweeps: int) ->
     return pa.Table.from_arrays(arrays, schema=schema)
 
 
-def column_numpy(table: pa.Table, name: str) -> np.ndarray:
+def column_numpy(table: pa.Table, name: str) -> NDArrayAny:
     """A column of the index as numpy: ``(E, ...)`` for fixed-size lists, ``(E,)`` object for strings."""
     arr = table.column(name).combine_chunks()
     shape = [len(arr)]
@@ -109,7 +109,8 @@ def column_numpy(table: pa.Table, name: str) -> np.ndarray:
     flat = arr
     while pa.types.is_fixed_size_list(flat.type):
         flat = flat.flatten()
-    return flat.to_numpy(zero_copy_only=False).reshape(shape)
+    out: NDArrayAny = flat.to_numpy(zero_copy_only=False).reshape(shape)
+    return out
 
 
 # ---------------------------------------------------------------- writing
@@ -131,7 +132,7 @@ class _PointsWriter:
                                      attributes={"format": GTDB_FORMAT, "schema_version": SCHEMA_VERSION})
         self.total = total
         self.arrays: dict[str, Any] = {}
-        self.bufs: dict[str, np.ndarray] = {}
+        self.bufs: dict[str, NDArrayAny] = {}
         # Small databases get small chunks (a chunk is stored whole, padded at the end).
         chunk = min(CHUNK_ROWS, max(MIN_CHUNK_ROWS, 1 << max(0, total - 1).bit_length()))
         shard = min(SHARD_ROWS, -(-max(total, 1) // chunk) * chunk)
@@ -249,25 +250,26 @@ def load_part(path: Path) -> EntryBatch:
 class _Segmented:
     """One point array as a few contiguous row blocks (memory-mapped shards, or one in-memory array)."""
 
-    def __init__(self, blocks: list[np.ndarray], block_rows: int) -> None:
+    def __init__(self, blocks: list[NDArrayAny], block_rows: int) -> None:
         self.blocks = blocks
         self.block_rows = block_rows
 
-    def take(self, rows: NDArrayInt) -> np.ndarray:
+    def take(self, rows: NDArrayInt) -> NDArrayAny:
         """Copy of the rows ``rows`` ``(n,)`` (any order)."""
         if len(self.blocks) == 1:
             return self.blocks[0][rows]
         blk = rows // self.block_rows
         first = int(blk.min()) if rows.size else 0
         if rows.size == 0 or first == int(blk.max()):
-            return self.blocks[first][rows - first * self.block_rows]
+            one: NDArrayAny = self.blocks[first][rows - first * self.block_rows]
+            return one
         out = np.empty((rows.size,) + self.blocks[0].shape[1:], dtype=self.blocks[0].dtype)
         for b in np.unique(blk):
             sel = blk == b
             out[sel] = self.blocks[b][rows[sel] - b * self.block_rows]
         return out
 
-    def span(self, start: int, stop: int) -> np.ndarray:
+    def span(self, start: int, stop: int) -> NDArrayAny:
         """Rows ``start:stop``: a view (read-only where memory-mapped) when they lie in one block."""
         b = start // self.block_rows
         if len(self.blocks) == 1 or (stop - 1) // self.block_rows == b or stop <= start:
@@ -340,7 +342,7 @@ def _zarr_arrays(path: Path) -> dict[str, _Segmented]:
     store = zarr.storage.ZipStore(path, mode="r")
     try:
         g = zarr.open_group(store, mode="r")
-        return {s["name"]: _Segmented([np.asarray(g[s["name"]][...])], 1 << 62) for s in gtdb_arrays()}
+        return {s["name"]: _Segmented([np.asarray(cast("zarr.Array[Any]", g[s["name"]])[...])], 1 << 62) for s in gtdb_arrays()}
     finally:
         store.close()
 
@@ -372,12 +374,12 @@ class EntryPoints(NamedTuple):
     Views into the database (read-only where memory-mapped): copy before changing them.
     """
 
-    xyz: np.ndarray          #: (n, 3) float32, BOX
-    intensity: np.ndarray    #: (n,) float32
-    time_lag: np.ndarray     #: (n,) float32 s
-    sweep_index: np.ndarray  #: (n,) uint8
-    flow: np.ndarray         #: (n, 3) float32, BOX
-    flow_valid: np.ndarray   #: (n,) bool
+    xyz: NDArrayF32          #: (n, 3) float32, BOX
+    intensity: NDArrayF32    #: (n,) float32
+    time_lag: NDArrayF32     #: (n,) float32 s
+    sweep_index: NDArrayU8   #: (n,) uint8
+    flow: NDArrayF32         #: (n, 3) float32, BOX
+    flow_valid: NDArrayBool  #: (n,) bool
 
 
 _STR_FIELDS = ("sample_token", "scene", "instance_token", "class_name", "category", "attribute")
@@ -426,7 +428,7 @@ class GTDatabase:
         self.box_margin = float(self.manifest["build"]["box_margin"])
         self.box_margin_below = float(self.manifest["build"].get("box_margin_below", self.box_margin))
         e = int(self.index.num_rows)
-        self._entry: dict[str, np.ndarray] = {}
+        self._entry: dict[str, NDArrayAny] = {}
         for f in EntryBatch.ENTRY_FIELDS:
             v = column_numpy(self.index, f)
             self._entry[f] = np.array(v.tolist(), dtype=np.str_) if f in _STR_FIELDS and e else v
@@ -593,7 +595,8 @@ def validate_gtdb(out: Path | str) -> list[str]:
         for spec in gtdb_arrays():
             want_shape = tuple(total if d == "P" else int(d) for d in spec["shape"])
             try:
-                arr = group[spec["name"]]
+                # a member named by the schema is an array (cast: a group there fails on .dtype below)
+                arr = cast("zarr.Array[Any]", group[spec["name"]])
             except KeyError:
                 problems.append(f"{rel}/{POINTS_NAME}: array '{spec['name']}' missing")
                 continue

@@ -92,7 +92,8 @@ def polygon_area(vertices: NDArrayF64, count: NDArrayInt) -> NDArrayF64:
     nxt = np.where(idx + 1 < count[:, None], idx + 1, 0)
     q = vertices[np.arange(p)[:, None], nxt]
     cross = vertices[..., 0] * q[..., 1] - vertices[..., 1] * q[..., 0]
-    return 0.5 * np.where(valid, cross, 0.0).sum(axis=1)
+    result: NDArrayF64 = 0.5 * np.where(valid, cross, 0.0).sum(axis=1)
+    return result
 
 
 def clip_convex_polygons(subject: NDArrayF64, count: NDArrayInt,

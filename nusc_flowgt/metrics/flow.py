@@ -244,7 +244,8 @@ def point_class_group(instance: NDArrayInt, instance_class: Sequence[str]) -> ND
     if idx.size and (idx.max(initial=-1) >= len(instance_class) or idx.min(initial=0) < -1):
         raise ValueError(f"instance indices must lie in [-1, {len(instance_class)}), got "
                          f"[{idx.min()}, {idx.max()}]")
-    return table[np.where(idx < 0, len(instance_class), idx)]
+    result: NDArrayInt = table[np.where(idx < 0, len(instance_class), idx)]
+    return result
 
 
 @dataclass(frozen=True)
