@@ -27,6 +27,9 @@ from nusc_flowgt.gt import Track
 if TYPE_CHECKING:  # pragma: no cover
     from nuscenes.nuscenes import NuScenes
 
+#: A devkit table record (one row of a nuScenes JSON table).
+Record = dict[str, Any]
+
 #: The devkit splits that partition each official version (others fall back to train/val/test).
 VERSION_SPLITS: dict[str, tuple[str, ...]] = {
     "v1.0-mini": ("mini_train", "mini_val"),
@@ -150,7 +153,8 @@ class ScenePlan:
 
     def global_T_W(self, sample: SamplePlan) -> NDArrayF64:
         """``(4, 4)`` the sample's keyframe LIDAR_TOP frame in the global frame."""
-        return self.global_T_lidar[sample.chain_index]
+        result: NDArrayF64 = self.global_T_lidar[sample.chain_index]
+        return result
 
     def W_T_sweep(self, sample: SamplePlan) -> NDArrayF64:
         """``(S, 4, 4)`` float64 transforms from each window sweep's LIDAR_TOP frame into ``W``.
@@ -208,7 +212,7 @@ def vanished_instances(sample_times: NDArrayInt, sample_idx: int, oldest_sweep_t
     return sorted(seen - annotated_sets[sample_idx])
 
 
-def _lidar_chain(nusc: "NuScenes", first_sample_token: str) -> list[dict]:
+def _lidar_chain(nusc: "NuScenes", first_sample_token: str) -> list[Record]:
     """The LIDAR_TOP sample_data records of a scene in time order (walk prev to the start, then next)."""
     sample = nusc.get("sample", first_sample_token)
     if LIDAR_CHANNEL not in sample["data"]:
@@ -224,7 +228,7 @@ def _lidar_chain(nusc: "NuScenes", first_sample_token: str) -> list[dict]:
     return chain
 
 
-def annotation_velocity(ann: dict, by_token: dict[str, dict], sample_time_us: dict[str, int],
+def annotation_velocity(ann: Record, by_token: dict[str, Record], sample_time_us: dict[str, int],
                         max_time_diff: float = 1.5) -> tuple[float, float, float] | None:
     """m/s velocity ``(vx, vy, vz)`` of an annotation in the global frame, by the devkit's ``box_velocity``
     rule, from records already at hand (None if a ``prev`` / ``next`` annotation is not in ``by_token``).
@@ -256,7 +260,7 @@ def annotation_velocity(ann: dict, by_token: dict[str, dict], sample_time_us: di
 _NAN3: Final[tuple[float, float, float]] = (math.nan, math.nan, math.nan)
 
 
-def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> ScenePlan:
+def make_scene_plan(nusc: "NuScenes", scene: Record, split: str, nsweeps: int) -> ScenePlan:
     """Plan one scene: sweep chain with poses, keyframe windows, annotations and instance tracks.
 
     Args:
@@ -293,10 +297,10 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
     inst_index: dict[str, int] = {}
     inst_class: list[str] = []
     inst_category: list[str] = []
-    inst_anns: list[list[dict]] = []
-    per_sample_anns: list[list[tuple[dict, int]]] = []
+    inst_anns: list[list[Record]] = []
+    per_sample_anns: list[list[tuple[Record, int]]] = []
     for rec in samples_rec:
-        anns = []
+        anns: list[tuple[Record, int]] = []
         for ann_tok in rec["anns"]:
             ann = nusc.get("sample_annotation", ann_tok)
             idx = inst_index.get(ann["instance_token"])
@@ -315,26 +319,26 @@ def make_scene_plan(nusc: "NuScenes", scene: dict, split: str, nsweeps: int) -> 
     sample_time_of = {s["token"]: int(s["timestamp"]) for s in samples_rec}
     ann_by_token = {a["token"]: a for anns in inst_anns for a in anns}
 
-    def velocity(a: dict) -> Any:
+    def velocity(a: Record) -> Any:
         v = annotation_velocity(a, ann_by_token, sample_time_of)
         return nusc.box_velocity(a["token"]) if v is None else v
 
     @functools.cache
     def attribute_name(token: str) -> str:
-        return nusc.get("attribute", token)["name"]
+        return str(nusc.get("attribute", token)["name"])
 
     @functools.cache
     def visibility_level(token: str) -> str:
-        return nusc.get("visibility", token)["level"]
+        return str(nusc.get("visibility", token)["level"])
 
     tracks = []
-    for anns in inst_anns:
-        anns = sorted(anns, key=lambda a: sample_time_of[a["sample_token"]])
+    for track_anns in inst_anns:
+        by_time = sorted(track_anns, key=lambda a: sample_time_of[a["sample_token"]])
         tracks.append(Track(
-            times_us=np.array([sample_time_of[a["sample_token"]] for a in anns], dtype=np.int64),
-            centers=np.array([a["translation"] for a in anns], dtype=np.float64),
-            quats=np.array([a["rotation"] for a in anns], dtype=np.float64),
-            sizes=np.array([a["size"] for a in anns], dtype=np.float64),
+            times_us=np.array([sample_time_of[a["sample_token"]] for a in by_time], dtype=np.int64),
+            centers=np.array([a["translation"] for a in by_time], dtype=np.float64),
+            quats=np.array([a["rotation"] for a in by_time], dtype=np.float64),
+            sizes=np.array([a["size"] for a in by_time], dtype=np.float64),
         ))
 
     annotated_sets = [{idx for _, idx in anns} for anns in per_sample_anns]

@@ -26,7 +26,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from nusc_flowgt._types import NDArrayF64, NDArrayFloat, NDArrayInt
+from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayFloat
 from nusc_flowgt.constants import Segment
 from nusc_flowgt.geometry import box_corners_bev
 from nusc_flowgt.gt.labels import center_displacement
@@ -163,7 +163,7 @@ def sample_variants(sample: Sample, predicted_flow: NDArrayFloat | None = None) 
     return out
 
 
-def _draw_boxes(ax: Any, boxes: NDArrayFloat, dynamic: NDArrayInt, lw: float, style: str = "-",
+def _draw_boxes(ax: Any, boxes: NDArrayFloat, dynamic: NDArrayBool, lw: float, style: str = "-",
                 alpha: float = 1.0) -> None:
     from matplotlib.collections import LineCollection
 
@@ -179,7 +179,7 @@ def _draw_boxes(ax: Any, boxes: NDArrayFloat, dynamic: NDArrayInt, lw: float, st
     ax.add_collection(LineCollection(list(heads), colors=colors, linewidths=lw, linestyles=style, zorder=4))
 
 
-def _scatter(ax: Any, xyz: NDArrayF64, lag: NDArrayF64, fg: NDArrayInt, window: tuple[float, float, float, float],
+def _scatter(ax: Any, xyz: NDArrayF64, lag: NDArrayF64, fg: NDArrayBool, window: tuple[float, float, float, float],
              vmax: float, sizes: tuple[float, float], cmap: str) -> Any:
     """Background points small and light grey; object points larger, on top, coloured by time lag."""
     x0, x1, y0, y1 = window
@@ -276,7 +276,8 @@ def render_sample(sample: Sample, png: Path | str, *, predicted_flow: NDArrayFlo
         cb = fig.colorbar(sc, cax=cax, orientation="horizontal")
         cb.ax.set_title("time lag t_keyframe - t_sweep (s)", fontsize=8, pad=2)
         cb.ax.tick_params(labelsize=7)
-        cb.solids.set_alpha(1.0)
+        if cb.solids is not None:   # set by colorbar() for a scatter mappable
+            cb.solids.set_alpha(1.0)
 
     spreads: list[list[float]] = []
     top0 = TITLE_IN + MAIN_PANEL_IN
@@ -335,7 +336,8 @@ def _oldest_box(sample: Sample, j: int) -> NDArrayF64 | None:
     has = np.flatnonzero(np.isfinite(bs).all(axis=1))
     if has.size == 0 or has.max() == 0:
         return None
-    return bs[has.max()]
+    result: NDArrayF64 = bs[has.max()]
+    return result
 
 
 __all__ = ["RenderResult", "Variant", "figure_size", "heading_spread", "instance_displacement", "pick_sample",

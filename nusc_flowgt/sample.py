@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -115,6 +116,6 @@ class Sample:
         """``K``, the build's window length (the second axis of ``motions``)."""
         return int(self.motions.shape[1])
 
-    def replace(self, **changes: object) -> "Sample":
+    def replace(self, **changes: Any) -> "Sample":
         """A copy with some fields replaced (validated again)."""
         return dataclasses.replace(self, **changes)

@@ -77,7 +77,8 @@ class LidarModel:
 
     def elevations(self) -> NDArrayF64:
         """``(n_beams,)`` beam elevations (radians), ring order."""
-        return np.radians(np.linspace(self.elev_min_deg, self.elev_max_deg, self.n_beams))
+        result: NDArrayF64 = np.radians(np.linspace(self.elev_min_deg, self.elev_max_deg, self.n_beams))
+        return result
 
     def azimuths(self) -> NDArrayF64:
         """``(n_azimuth,)`` column azimuths in the sensor frame (radians, ``atan2(y, x)``), from -pi."""

@@ -14,6 +14,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from nusc_flowgt._types import NDArrayAny, NDArrayF64
 from nusc_flowgt.synthetic.catalog import ATTRIBUTES, CATEGORIES, VISIBILITIES
 
 Record = dict[str, Any]
@@ -117,7 +118,7 @@ def write_json(path: Path, obj: Any) -> None:
     path.write_text(json.dumps(obj, indent=2, sort_keys=True, ensure_ascii=True) + "\n", encoding="ascii")
 
 
-def write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+def write_npz(path: Path, arrays: Mapping[str, NDArrayAny]) -> None:
     """Write a compressed ``.npz`` that ``np.load(path)`` reads, byte-identical for equal arrays.
 
     ``numpy.savez_compressed`` stamps the current time into the zip entries; this writer uses a
@@ -129,14 +130,15 @@ def write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
             if arr.dtype.hasobject:
                 raise ValueError(f"{name}: object arrays are not allowed in the truth file")
             buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+            # numpy 1.x stubs declare np.lib.format.write_array without annotations
+            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)  # type: ignore[no-untyped-call]
             info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
             zf.writestr(info, buf.getvalue(), compresslevel=1)
 
 
-def write_map_png(path: Path, size_px: tuple[int, int], tiles: Sequence[tuple[int, int, list[np.ndarray]]],
+def write_map_png(path: Path, size_px: tuple[int, int], tiles: Sequence[tuple[int, int, list[NDArrayF64]]],
                   tile_px: int, resolution: float) -> None:
     """Write a binary semantic-prior map (255 = road and sidewalk) as an 8-bit PNG.
 

@@ -139,7 +139,8 @@ class Path:
         s0 = s[np.argmin(d2, axis=1)]
         fine = s0[:, None] + np.linspace(-0.5, 0.5, 101)[None]
         d2f = ((self.xy(fine) - pts[:, None, :]) ** 2).sum(-1)
-        return fine[np.arange(len(pts)), np.argmin(d2f, axis=1)]
+        result: NDArrayF64 = fine[np.arange(len(pts)), np.argmin(d2f, axis=1)]
+        return result
 
     def offset(self, d: float) -> "Path":
         """The parallel curve at lateral offset ``d`` (metres, + left), parameterised by its own arclength."""
@@ -337,7 +338,8 @@ class ObjectStates:
 def wrap_angle(a: NDArrayFloat | float) -> NDArrayF64:
     """Angles wrapped to ``(-pi, pi]``."""
     a = np.asarray(a, dtype=np.float64)
-    return np.pi - np.mod(np.pi - a, 2 * np.pi)
+    result: NDArrayF64 = np.pi - np.mod(np.pi - a, 2 * np.pi)
+    return result
 
 
 def ground_height(world: SceneWorld, x: NDArrayFloat, y: NDArrayFloat) -> NDArrayF64:
@@ -445,8 +447,10 @@ def bev_overlap(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayBool:
     a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
     shape = a.shape[:-1]
     a2, b2 = a.reshape(-1, 5), b.reshape(-1, 5)
-    to7 = lambda r: np.stack([r[:, 0], r[:, 1], np.zeros(len(r)), r[:, 2], r[:, 3],  # noqa: E731
-                              np.zeros(len(r)), r[:, 4]], 1)
+
+    def to7(r: NDArrayF64) -> NDArrayF64:
+        return np.stack([r[:, 0], r[:, 1], np.zeros(len(r)), r[:, 2], r[:, 3], np.zeros(len(r)), r[:, 4]], 1)
+
     ca, cb = box_corners_bev(to7(a2)), box_corners_bev(to7(b2))          # (N, 4, 2)
     sep = np.zeros(len(a2), dtype=bool)
     for r in (a2, b2):
@@ -454,7 +458,8 @@ def bev_overlap(a: NDArrayFloat, b: NDArrayFloat) -> NDArrayBool:
             ax = np.stack([np.cos(ang), np.sin(ang)], 1)[:, None, :]       # (N, 1, 2)
             pa, pb = (ca * ax).sum(-1), (cb * ax).sum(-1)
             sep |= (pa.max(1) < pb.min(1)) | (pb.max(1) < pa.min(1))
-    return (~sep).reshape(shape)
+    result: NDArrayBool = (~sep).reshape(shape)
+    return result
 
 
 # ----------------------------------------------------------------------------------------------
@@ -537,7 +542,7 @@ class _Placer:
         return False
 
     def try_add(self, group: list[Agent], max_dist: float, min_keyframes: int, margin: float) -> bool:
-        fps = []
+        fps: list[NDArrayF64] = []
         for ag in group:
             fp = self.footprint(ag, margin)
             d = np.hypot(*(fp[self.kf, :2] - self.lidar_xy[self.kf]).T)
@@ -597,8 +602,8 @@ def _static_structures(rng: np.random.Generator, lanes: _Lanes, ego_xy: NDArrayF
             while s < s_hi:
                 ln = rng.uniform(8.0, 30.0)
                 smid = s + ln / 2
-                x, y, th, _ = road.pose(smid)
-                x, y, th = float(x), float(y), float(th)
+                pose_x, pose_y, pose_th, _ = road.pose(smid)
+                x, y, th = float(pose_x), float(pose_y), float(pose_th)
                 nx, ny = -math.sin(th), math.cos(th)
                 if rng.random() < 0.15:   # a low wall along the sidewalk
                     setback, depth, h, kind = rng.uniform(10.2, 10.8), 0.3, rng.uniform(1.0, 2.2), STATIC_WALL
@@ -619,11 +624,12 @@ def _static_structures(rng: np.random.Generator, lanes: _Lanes, ego_xy: NDArrayF
             # poles (street lights, sign posts) on the sidewalk
             s = s_lo + rng.uniform(0, 10)
             while s < s_hi:
-                x, y, th, _ = road.pose(s)
-                px, py = float(x) - side * 9.6 * math.sin(float(th)), float(y) + side * 9.6 * math.cos(float(th))
+                pose_x, pose_y, pose_th, _ = road.pose(s)
+                x, y, th = float(pose_x), float(pose_y), float(pose_th)
+                px, py = x - side * 9.6 * math.sin(th), y + side * 9.6 * math.cos(th)
                 h = rng.uniform(4.0, 8.0)
                 zc = a * px + b * py + c
-                box = np.array([px, py, zc + (h - 0.5) / 2, 0.3, 0.3, h + 0.5, float(th)])
+                box = np.array([px, py, zc + (h - 0.5) / 2, 0.3, 0.3, h + 0.5, th])
                 if clear_of_roads(box, 7.0) and not overlaps_existing(box):
                     boxes.append(box)
                     kinds.append(STATIC_POLE)
@@ -836,8 +842,8 @@ def generate_world(rng: np.random.Generator, duration: float, kf_times: NDArrayF
     def static_on(lane: str, s: float, category: str, size: tuple[float, float, float],
                   heading_offset: float = 0.0, parked: bool = False, refl: float = 30.0,
                   lateral: float = 0.0) -> Agent:
-        x, y, th, _ = L[lane].pose(s)
-        x, y, th = float(x), float(y), float(th)
+        pose_x, pose_y, pose_th, _ = L[lane].pose(s)
+        x, y, th = float(pose_x), float(pose_y), float(pose_th)
         x, y = x - lateral * math.sin(th), y + lateral * math.cos(th)
         return Agent(category, size, Path(x, y, th, (1.0,), (0.0,)), 0.0, SpeedProfile.constant(0.0),
                      heading_offset=heading_offset, parked=parked, reflectivity=refl)
@@ -884,8 +890,8 @@ def generate_world(rng: np.random.Generator, duration: float, kf_times: NDArrayF
 
         def worker() -> list[Agent] | None:
             cat, size = _ped_category(rng, worker=True)
-            x, y, th, _ = L[zone[0]].pose(float(zone[1]) + rng.uniform(-6.0, 6.0))
-            x, y, th = float(x), float(y), float(th)
+            pose_x, pose_y, pose_th, _ = L[zone[0]].pose(float(zone[1]) + rng.uniform(-6.0, 6.0))
+            x, y, th = float(pose_x), float(pose_y), float(pose_th)
             wx, wy = x + 2.6 * math.sin(th), y - 2.6 * math.cos(th)      # curb side of the vehicle
             v = rng.uniform(0.3, 0.8)
             prof = SpeedProfile(v, (rng.uniform(0.5, 3.0), v / 1.0, rng.uniform(1.0, 3.0), v / 1.0),
@@ -975,8 +981,9 @@ def generate_world(rng: np.random.Generator, duration: float, kf_times: NDArrayF
             return [truck]
         tr_size = _size(rng, "trailer")
         gap = truck.size[1] / 2 + tr_size[1] / 2 + 1.0
-        trailer = Agent("vehicle.trailer", tr_size, truck.path, truck.s0 - gap, prof, reflectivity=rng.uniform(30, 80))
-        return [truck, trailer]
+        trailer_ag = Agent("vehicle.trailer", tr_size, truck.path, truck.s0 - gap, prof,
+                           reflectivity=rng.uniform(30, 80))
+        return [truck, trailer_ag]
 
     if attempt(lambda: fast_large("bus"), 60, 45.0, 2, 0.1):
         features.append("fast bus")
@@ -1000,14 +1007,14 @@ def generate_world(rng: np.random.Generator, duration: float, kf_times: NDArrayF
         attempt(lambda: parked("truck", "vehicle.truck", kf_xy, 55.0), 6, 60.0, 1, 0.15)
 
     # lead vehicle ahead of the ego, accelerating away
-    def lead() -> list[Agent] | None:
+    def lead_car() -> list[Agent] | None:
         s_e = ego_s_on("M_fwd", 0.0)
         acc = rng.uniform(0.3, 1.5)
         prof = SpeedProfile(v_c + rng.uniform(0.0, 1.5), (rng.uniform(2.0, 6.0),), (acc,))
         return [mover("M_fwd", "vehicle.car", _size(rng, "car"), prof, s_e + rng.uniform(14.0, 30.0), 0.0,
                       refl=rng.uniform(15, 70))]
 
-    if attempt(lead, 10, 60.0, 1, 0.25):
+    if attempt(lead_car, 10, 60.0, 1, 0.25):
         features.append("following a car")
 
     # follower: brakes and waits behind the ego, then drives straight on
@@ -1072,8 +1079,8 @@ def generate_world(rng: np.random.Generator, duration: float, kf_times: NDArrayF
         cat, size = _ped_category(rng)
         r = rng.random()
         refl = rng.uniform(15, 40)
-        x, y, th, _ = L[lane].pose(s)
-        x, y, th = float(x), float(y), float(th)
+        pose_x, pose_y, pose_th, _ = L[lane].pose(s)
+        x, y, th = float(pose_x), float(pose_y), float(pose_th)
         if r < 0.25:   # standing
             return [static_on(lane, s, cat, size, heading_offset=rng.uniform(-math.pi, math.pi), refl=refl,
                               lateral=rng.uniform(-1.2, 1.2))]

@@ -27,6 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from nusc_flowgt._types import NDArrayF64, NDArrayFloat, NDArrayInt, NDArrayU8
 from nusc_flowgt.constants import CATEGORY_TO_DETECTION, DETECTION_CLASSES, IGNORE_CLASS, detection_class
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import quat_from_yaw, rotmat_to_quat, transform_from_pose
@@ -108,7 +109,7 @@ class SceneOutput:
     name: str
     location: str
     records: dict[str, list[Record]]
-    road_polygons: list[np.ndarray]
+    road_polygons: list[NDArrayF64]
     points_per_sweep: list[int]
     n_objects: int
     annotations_by_class: dict[str, int] = field(default_factory=dict)
@@ -139,7 +140,7 @@ def lidar_calibration() -> tuple[list[float], list[float]]:
     return list(LIDAR_TRANSLATION), floats(rotmat_to_quat(rz @ ry @ rx))
 
 
-def lidar_to_global_devkit(points: np.ndarray, ego_pose: Record, calib: Record) -> np.ndarray:
+def lidar_to_global_devkit(points: NDArrayFloat, ego_pose: Record, calib: Record) -> NDArrayF64:
     """Sensor-frame points to global with the devkit's ``transform_matrix``, as the devkit user would.
 
     Args:
@@ -154,10 +155,11 @@ def lidar_to_global_devkit(points: np.ndarray, ego_pose: Record, calib: Record) 
 
     g = transform_matrix(ego_pose["translation"], Quaternion(ego_pose["rotation"])) @ \
         transform_matrix(calib["translation"], Quaternion(calib["rotation"]))
-    return g[:3, :3] @ points[:, :3].T.astype(np.float64) + g[:3, 3:4]
+    out: NDArrayF64 = g[:3, :3] @ points[:, :3].T.astype(np.float64) + g[:3, 3:4]
+    return out
 
 
-def count_points_in_annotation(points_global: np.ndarray, translation: list[float], size: list[float],
+def count_points_in_annotation(points_global: NDArrayF64, translation: list[float], size: list[float],
                                rotation: list[float]) -> int:
     """``num_lidar_pts`` of a box: the devkit's ``points_in_box`` on ``(3, N)`` global points."""
     from nuscenes.utils.data_classes import Box
@@ -222,8 +224,8 @@ def generate_scene(job: SceneJob, progress: ProgressFn | None = None) -> SceneOu
                          "translation": floats(cal_t), "rotation": floats(cal_q), "camera_intrinsic": []}
     ego_recs: list[Record] = []
     sd_recs: list[Record] = []
-    point_obj: list[np.ndarray] = []
-    point_kind: list[np.ndarray] = []
+    point_obj: list[NDArrayInt] = []
+    point_kind: list[NDArrayU8] = []
     n_pts_sweep: list[int] = []
     kf_counts = np.zeros((len(kf_idx), n_obj), dtype=np.int64)
     kf_vis = np.zeros((len(kf_idx), n_obj))
