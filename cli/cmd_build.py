@@ -4,7 +4,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 from rich.table import Table
@@ -61,9 +61,10 @@ def _build_infos_cmd(
     from nusc_flowgt.gt import GTConfig
     from nusc_flowgt.io import ShardCodec
 
-    overrides = {k: v for k, v in (("interp", interp), ("outside", outside), ("box_margin", box_margin),
-                                   ("box_margin_below", box_margin_below), ("dynamic_threshold", dynamic_threshold))
-                 if v is not None}
+    overrides: dict[str, Any] = {
+        k: v for k, v in (("interp", interp), ("outside", outside), ("box_margin", box_margin),
+                          ("box_margin_below", box_margin_below), ("dynamic_threshold", dynamic_threshold))
+        if v is not None}
     codec = ShardCodec(uncompressed=()) if compress_xyz else ShardCodec()
     config = BuildConfig(nsweeps=nsweeps, gt=dataclasses.replace(GTConfig(), **overrides), codec=codec)
     with progress_bar(console=out_console) as bar:
@@ -85,7 +86,7 @@ def _build_infos_cmd(
                       f"shards {c['shard_bytes'] / 1e6:.1f} MB = {ratio:.2f}x the input .pcd.bin bytes -> {out}")
 
 
-def _codec_text(codec: dict) -> str:
+def _codec_text(codec: dict[str, Any]) -> str:
     """One line for a manifest's ``config.codec``: the Blosc settings and the arrays stored uncompressed."""
     raw = codec.get("uncompressed", [])  # absent in builds from before the option: all compressed
     return (f"Blosc {codec['cname']} level {codec['clevel']}, shuffle {codec['shuffle_policy']}; uncompressed: "
@@ -171,7 +172,7 @@ def _inspect_cmd(out: Path = typer.Argument(..., help="Build folder."),
     out_console.print(cl)
 
 
-def _print_sample(d: dict) -> None:
+def _print_sample(d: dict[str, Any]) -> None:
     head = Table(title=f"sample {d['token']}", show_header=False)
     head.add_column("key", style="bold")
     head.add_column("value")
