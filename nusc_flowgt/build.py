@@ -44,7 +44,7 @@ from nusc_flowgt.gt import GTConfig, PackedTracks, SweepBoxes, plan_sample_gt, t
 from nusc_flowgt.io.codec import ShardCodec
 from nusc_flowgt.io.durable import remove_path, write_atomic, write_parquet_atomic
 from nusc_flowgt.io.pcd import prefetch, read_pcd_bin
-from nusc_flowgt.io.shard_reader import read_shard_index
+from nusc_flowgt.io.shard_reader import ShardIndex, read_shard_index
 from nusc_flowgt.io.shard_writer import ShardWriter
 from nusc_flowgt.lock import LOCK_NAME, FolderLock, busy_hint
 from nusc_flowgt.plan import SamplePlan, ScenePlan, make_plans, version_splits
@@ -310,7 +310,7 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
     work = work if work is not None else WorkBuffers()
     entries = work.entries(max(rows, default=0))
     raw_buf = work.raw(max(rows, default=0) + 1)      # a row more: a file that grew reads as too long
-    labels = (out["instance"], out["segment"], out["flow"], out["flow_valid"])
+    instance, segment, flow, flow_valid = out["instance"], out["segment"], out["flow"], out["flow_valid"]
     box_points = labeler.new_counts()
     counts = []
     start = 0
@@ -320,14 +320,15 @@ def compute_sample_arrays(dataroot: Path, plan: ScenePlan, sample: SamplePlan, c
         if raw.shape[0] != n_rows:
             raise FlowGTError(f"{path} changed size while the build was reading it; rerun with --resume")
         kept = labeler.label_sweep(k, raw, rot32[k], trans32[k], bool(identity[k]), xyz[start:], intensity[start:],
-                                   entries, tuple(a[start:] for a in labels), box_points)
+                                   entries, (instance[start:], segment[start:], flow[start:], flow_valid[start:]),
+                                   box_points)
         end = start + kept
         sweep_index[start:end] = k
         counts.append(kept)
         start = end
     dropped = total - start  # rows with a NaN / inf x, y, z or intensity (the ring column is unused)
     points = {name: a[:start] for name, a in out.items()}
-    gt = labeler.result(tuple(a[:start] for a in labels), box_points)
+    gt = labeler.result((instance[:start], segment[:start], flow[:start], flow_valid[:start]), box_points)
     num_points = gt.num_points
     return SampleArrays(
         points=points,
@@ -351,12 +352,13 @@ def scene_sweep_boxes(plan: ScenePlan, config: GTConfig) -> SweepBoxes | None:
 
 @dataclass
 class SceneJob:
-    """What one worker gets: a scene plan, where to read and write, the config, samples to skip."""
+    """What one worker gets: a scene plan, where to read and write, the config (as the manifest records
+    it, read back), samples to skip."""
 
     plan: ScenePlan
     dataroot: str
     shard_path: str
-    config: dict[str, Any]
+    config: BuildConfig
     skip: tuple[str, ...]
 
 
@@ -367,8 +369,9 @@ class SceneResult:
     scene: str
     digest: str
     samples: int
-    #: The shard's index as :func:`nusc_flowgt.io.read_shard_index` reads it (so the infos need no re-read).
-    index: dict[str, Any] | None = None
+    #: The shard's index as :func:`~nusc_flowgt.io.shard_reader.read_shard_index` reads it (so the infos
+    #: need no re-read).
+    index: ShardIndex | None = None
 
 
 def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -> SceneResult:
@@ -377,7 +380,7 @@ def build_scene(job: SceneJob, on_sample: Callable[[str], None] | None = None) -
     After each sample the scene name goes to ``on_sample`` if given, else to
     :func:`nusc_flowgt.executor.emit` (the progress of the build that runs this task).
     """
-    config = BuildConfig.from_dict(job.config)
+    config = job.config
     plan = job.plan
     dataroot = Path(job.dataroot)
     writer = ShardWriter(Path(job.shard_path), config.nsweeps, config.codec, {
@@ -502,38 +505,137 @@ def _remove_build(out: Path) -> None:
         remove_path(out / name)
 
 
-def _journal_entries(out: Path) -> dict[str, dict[str, Any]]:
-    entries: dict[str, dict[str, Any]] = {}
-    path = out / PARTIAL_DIR / "journal.jsonl"
-    if path.is_file():
-        for line in path.read_text(encoding="utf-8").splitlines():
-            try:
-                e = json.loads(line)
-                entries[e["scene"]] = e
-            except (ValueError, KeyError, TypeError):
-                continue  # a torn last line of a killed build
-    return entries
+@dataclass(frozen=True)
+class ShardKey:
+    """What a scene's finished shard depends on besides the config: a shard is reused only if these match.
+
+    Attributes:
+        skip: tokens of the scene's samples skipped (bad input files), in scene order.
+        input_bytes: bytes of the ``.pcd.bin`` files its samples read.
+        software: versions of the packages that wrote it (:func:`_software`).
+    """
+
+    skip: tuple[str, ...]
+    input_bytes: int
+    software: dict[str, str]
+
+    def to_json(self) -> dict[str, Any]:
+        """The fields as a journal line records them."""
+        return {"skip": list(self.skip), "input_bytes": self.input_bytes, "software": self.software}
 
 
-def _append_journal(out: Path, entry: dict[str, Any]) -> None:
-    with open(out / PARTIAL_DIR / "journal.jsonl", "a", encoding="utf-8") as f:
-        f.write(json.dumps(entry, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+@dataclass(frozen=True)
+class JournalEntry:
+    """A finished shard as the resume journal (or a finished build's manifest) records it; the fields
+    other than ``scene`` and ``digest`` hold what was recorded, of any JSON type.
+
+    Attributes:
+        scene: scene name. digest: the shard file's :data:`~nusc_flowgt.schema.DIGEST`.
+        skip, input_bytes, software: as :class:`ShardKey` when it was written.
+    """
+
+    scene: str
+    digest: str
+    skip: Any
+    input_bytes: Any
+    software: Any
+
+    @classmethod
+    def from_json(cls, e: Any) -> "JournalEntry":
+        """From one journal line (raises ``KeyError`` / ``TypeError`` on a torn or foreign one)."""
+        if not isinstance(e, dict):
+            raise TypeError("not a journal entry")
+        return cls(scene=e["scene"], digest=e[DIGEST], skip=e.get("skip"), input_bytes=e.get("input_bytes"),
+                   software=e.get("software"))
+
+    @classmethod
+    def finished(cls, scene: str, digest: str, key: ShardKey) -> "JournalEntry":
+        """The entry of a shard just written with ``key``."""
+        k = key.to_json()
+        return cls(scene=scene, digest=digest, skip=k["skip"], input_bytes=k["input_bytes"], software=k["software"])
+
+    def matches(self, key: ShardKey) -> bool:
+        """Whether the shard was written with the same :class:`ShardKey`."""
+        return all(getattr(self, k) == v for k, v in key.to_json().items())
+
+    def to_json(self) -> dict[str, Any]:
+        """The journal line's fields (written with sorted keys)."""
+        return {"scene": self.scene, DIGEST: self.digest, "skip": self.skip, "input_bytes": self.input_bytes,
+                "software": self.software}
+
+
+class BuildJournal:
+    """The unfinished state of a build in ``out/.flowgt-partial``: ``state.json`` (the identity of the
+    build being written, so that a rerun recognises it) and ``journal.jsonl`` (one line per finished
+    shard, fsynced, so that ``resume`` reuses the shards finished before an interruption).
+
+    Args:
+        out: the build's output folder (locked by the caller).
+    """
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.partial = out / PARTIAL_DIR
+        self.path = self.partial / "journal.jsonl"
+
+    def recorded(self) -> dict[str, JournalEntry]:
+        """Scene -> the shards recorded as finished: by the manifest of a finished build, then by the
+        journal of an unfinished one (later lines win; a torn last line is ignored)."""
+        done: dict[str, JournalEntry] = {}
+        old = _read_json(self.out / MANIFEST_NAME)
+        if isinstance(old, dict):
+            for e in old.get("shards", []):
+                done[e["scene"]] = JournalEntry(scene=e["scene"], digest=e[DIGEST], skip=e.get("skip", []),
+                                                input_bytes=e.get("input_bytes"), software=old.get("software"))
+        if self.path.is_file():
+            for line in self.path.read_text(encoding="utf-8").splitlines():
+                try:
+                    entry = JournalEntry.from_json(json.loads(line))
+                    done[entry.scene] = entry
+                except (ValueError, KeyError, TypeError):
+                    continue  # a torn last line of a killed build
+        return done
+
+    def start(self, ident: dict[str, Any], done: dict[str, JournalEntry], resume: bool) -> None:
+        """Mark ``out`` as an unfinished build of identity ``ident`` (the first write of a build): the
+        state, no manifest, empty ``shards/`` and ``infos/`` temporaries, and the journal holding ``done``
+        (without ``resume`` the old state is removed first)."""
+        if not resume:
+            remove_path(self.partial)
+        self.partial.mkdir(parents=True, exist_ok=True)
+        write_atomic(self.partial / "state.json", json.dumps(ident, sort_keys=True, indent=2).encode())
+        remove_path(self.out / MANIFEST_NAME)
+        (self.out / "shards").mkdir(exist_ok=True)
+        (self.out / "infos").mkdir(exist_ok=True)
+        for stale in list((self.out / "shards").glob(".tmp-*")) + list((self.out / "infos").glob(".tmp-*")):
+            remove_path(stale)
+        self.path.write_text("".join(json.dumps(e.to_json(), sort_keys=True) + "\n" for e in done.values()),
+                             encoding="utf-8")
+
+    def append(self, entry: JournalEntry) -> None:
+        """Record a finished shard (fsynced: it survives a crash right after)."""
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(entry.to_json(), sort_keys=True) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def finish(self) -> None:
+        """Remove the unfinished state (after the manifest is written)."""
+        remove_path(self.partial)
 
 
 # ---------------------------------------------------------------- infos
 
-def _infos_rows(plan: ScenePlan, shard_rel: str, index: dict[str, Any], skip: set[str]) -> list[dict[str, Any]]:
+def _infos_rows(plan: ScenePlan, shard_rel: str, index: ShardIndex, skip: set[str]) -> list[dict[str, Any]]:
     """Infos rows of one scene from its plan and its shard's index arrays."""
-    tokens = index["attrs"]["sample_tokens"]
+    tokens = index.sample_tokens
     pos = {t: i for i, t in enumerate(tokens)}
     rows = []
     for sample in plan.samples:
         if sample.token in skip:
             continue
         si = pos[sample.token]
-        i0, m = int(index["instance_offset"][si]), int(index["instance_count"][si])
+        i0, m = int(index.instance_offset[si]), int(index.instance_count[si])
         s = sample.num_sweeps
         g_T_w = plan.global_T_W(sample)
         a = len(sample.ann_tokens)
@@ -551,25 +653,25 @@ def _infos_rows(plan: ScenePlan, shard_rel: str, index: dict[str, Any], skip: se
             "sweep_paths": plan.window_files(sample),
             "sweep_timestamps": plan.sweep_times_of(sample).tolist(),
             "W_T_sweep": plan.W_T_sweep(sample).reshape(s, 16).tolist(),
-            "sweep_num_points": index["sweep_num_points"][si, :s].tolist(),
-            "num_dropped_points": int(index["num_dropped_points"][si]),
+            "sweep_num_points": index.sweep_num_points[si, :s].tolist(),
+            "num_dropped_points": int(index.num_dropped_points[si]),
             "num_annotated": a,
             "instance_tokens": [plan.instance_tokens[i] for i in inst],
             "annotation_tokens": list(sample.ann_tokens) + [""] * v,
             "instance_annotated": [True] * a + [False] * v,
             "gt_names": [plan.instance_class[i] for i in inst],
             "category": [plan.instance_category[i] for i in inst],
-            "gt_boxes": index["boxes"][i0:i0 + m].tolist(),
+            "gt_boxes": index.boxes[i0:i0 + m].tolist(),
             "gt_velocity": vel.tolist(),
             "num_lidar_pts": sample.num_lidar_pts.tolist() + [0] * v,
             "num_radar_pts": sample.num_radar_pts.tolist() + [0] * v,
             "attribute": list(sample.attribute) + [""] * v,
             "visibility": list(sample.visibility) + [""] * v,
-            "instance_dynamic": index["dynamic"][i0:i0 + m].tolist(),
-            "instance_displacement": index["displacement"][i0:i0 + m].tolist(),
-            "instance_num_points": index["num_points"][i0:i0 + m].tolist(),
+            "instance_dynamic": index.dynamic[i0:i0 + m].tolist(),
+            "instance_displacement": index.displacement[i0:i0 + m].tolist(),
+            "instance_num_points": index.num_points[i0:i0 + m].tolist(),
             "shard": shard_rel, "shard_sample_index": si,
-            "point_offset": int(index["point_offset"][si]), "point_count": int(index["point_count"][si]),
+            "point_offset": int(index.point_offset[si]), "point_count": int(index.point_count[si]),
             "instance_offset": i0, "instance_count": m,
         })
         if m != inst.size:
@@ -687,11 +789,222 @@ def build_infos(dataroot: Path | str, version: str, out: Path | str, config: Bui
                              progress=progress)
 
 
+@dataclass
+class JobPlan:
+    """The scenes a build writes and the shards it keeps (:func:`plan_jobs`).
+
+    Attributes:
+        active: the scenes with at least one good sample, in plan order (each gets a shard).
+        skips: scene -> tokens of its skipped samples. keys: scene -> its :class:`ShardKey` (active scenes).
+        shard_rel: scene -> ``shards/<scene>.zarr.zip`` (active scenes).
+        jobs: the scenes to build now. digests: scene -> digest of each shard kept (filled in by the build
+            for the others).
+        total_samples: good samples of the active scenes. finished_samples: those in the kept shards.
+    """
+
+    active: list[ScenePlan]
+    skips: dict[str, tuple[str, ...]]
+    keys: dict[str, ShardKey]
+    shard_rel: dict[str, str]
+    jobs: list[SceneJob]
+    digests: dict[str, str]
+    total_samples: int
+    finished_samples: int
+
+
+def plan_jobs(plans: Sequence[ScenePlan], pre: Preflight, software: dict[str, str], done: dict[str, JournalEntry],
+              *, resume: bool, out: Path, dataroot: Path, config: BuildConfig) -> JobPlan:
+    """Which scenes to build: those with at least one good sample whose shard is not already finished
+    (with ``resume``: the same inputs, skipped samples and software, and the file's digest as recorded)."""
+    skips = {p.scene_name: tuple(s.token for s in p.samples if s.token in pre.bad_samples) for p in plans}
+    active = [p for p in plans if len(skips[p.scene_name]) < len(p.samples)]
+    keys: dict[str, ShardKey] = {}
+    for p in active:
+        used = sorted({f for s in p.samples if s.token not in skips[p.scene_name] for f in p.window_files(s)})
+        keys[p.scene_name] = ShardKey(skip=skips[p.scene_name], input_bytes=int(sum(pre.file_bytes[f] for f in used)),
+                                      software=software)
+    shard_rel = {p.scene_name: f"shards/{p.scene_name}.zarr.zip" for p in active}
+    jobs: list[SceneJob] = []
+    digests: dict[str, str] = {}
+    finished = 0
+    recorded = BuildConfig.from_dict(config.to_dict())   # what the manifest records: the workers build with it
+    for p in active:
+        path = out / shard_rel[p.scene_name]
+        e = done.get(p.scene_name)
+        if (resume and e is not None and path.is_file() and e.matches(keys[p.scene_name])
+                and file_digest(path) == e.digest):
+            digests[p.scene_name] = e.digest
+            finished += len(p.samples) - len(skips[p.scene_name])
+            continue
+        jobs.append(SceneJob(plan=p, dataroot=str(dataroot), shard_path=str(path), config=recorded,
+                             skip=skips[p.scene_name]))
+    total = sum(len(p.samples) - len(skips[p.scene_name]) for p in active)
+    return JobPlan(active=active, skips=skips, keys=keys, shard_rel=shard_rel, jobs=jobs, digests=digests,
+                   total_samples=total, finished_samples=finished)
+
+
+class SampleCounter:
+    """The ``build`` progress: samples done (those of the kept shards first) out of the build's total."""
+
+    def __init__(self, done: int, total: int, progress: ProgressFn | None) -> None:
+        self.done, self.total, self.progress = done, total, progress
+        if progress:
+            progress(BuildProgress("build", done, total))
+
+    def on_sample(self, scene: str) -> None:
+        """One more sample of ``scene`` is written."""
+        self.done += 1
+        if self.progress:
+            self.progress(BuildProgress("build", self.done, self.total, scene))
+
+
+@dataclass(frozen=True)
+class ShardEntry:
+    """One shard of the manifest's ``shards`` list (keys in ``data_schema/v3/manifest.json``)."""
+
+    scene: str
+    split: str
+    path: str
+    digest: str
+    bytes: int
+    samples: int
+    points: int
+    instances: int
+    dropped_nan_points: int
+    input_bytes: int
+    skip: tuple[str, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        """The manifest's record (key order as written)."""
+        return {"scene": self.scene, "split": self.split, "path": self.path, DIGEST: self.digest,
+                "bytes": self.bytes, "samples": self.samples, "points": self.points, "instances": self.instances,
+                "dropped_nan_points": self.dropped_nan_points, "input_bytes": self.input_bytes,
+                "skip": list(self.skip)}
+
+
+@dataclass(frozen=True)
+class InfosEntry:
+    """One infos file of the manifest's ``infos`` list."""
+
+    split: str
+    path: str
+    digest: str
+    samples: int
+
+    def to_json(self) -> dict[str, Any]:
+        """The manifest's record (key order as written)."""
+        return {"split": self.split, "path": self.path, DIGEST: self.digest, "samples": self.samples}
+
+
+def assemble_infos(out: Path, jp: JobPlan, indexes: dict[str, ShardIndex], want_splits: Sequence[str],
+                   progress: ProgressFn | None) -> tuple[dict[str, list[dict[str, Any]]], list[ShardEntry]]:
+    """The infos rows of every split and the manifest's shard entries, scene by scene, from each shard's
+    index (handed back by its worker, else read back from the file: a kept shard)."""
+    rows_by_split: dict[str, list[dict[str, Any]]] = {s: [] for s in want_splits}
+    entries: list[ShardEntry] = []
+    for i, p in enumerate(jp.active):
+        rel = jp.shard_rel[p.scene_name]
+        index = indexes.pop(p.scene_name, None) or read_shard_index(out / rel)
+        rows = _infos_rows(p, rel, index, set(jp.skips[p.scene_name]))
+        rows_by_split[p.split].extend(rows)
+        entries.append(ShardEntry(
+            scene=p.scene_name, split=p.split, path=rel, digest=jp.digests[p.scene_name],
+            bytes=(out / rel).stat().st_size, samples=len(rows),
+            points=int(index.point_count.sum()), instances=int(index.instance_count.sum()),
+            dropped_nan_points=int(index.num_dropped_points.sum()),
+            input_bytes=jp.keys[p.scene_name].input_bytes, skip=jp.skips[p.scene_name]))
+        if progress:
+            progress(BuildProgress("infos", i + 1, len(jp.active), p.scene_name))
+    return rows_by_split, entries
+
+
+def write_infos(out: Path, rows_by_split: dict[str, list[dict[str, Any]]]) -> list[InfosEntry]:
+    """Write ``infos/<split>.parquet`` of each split (in the order given)."""
+    entries = []
+    for split, rows in rows_by_split.items():
+        rel = f"infos/{split}.parquet"
+        write_parquet_atomic(_rows_to_table(rows), out / rel)
+        entries.append(InfosEntry(split=split, path=rel, digest=file_digest(out / rel), samples=len(rows)))
+    return entries
+
+
+def make_manifest(*, version: str, dataroot: Path, config: BuildConfig, software: dict[str, str],
+                  want_splits: Sequence[str], skip_invalid: bool, shards: Sequence[ShardEntry],
+                  infos: Sequence[InfosEntry], skipped: list[dict[str, Any]]) -> Manifest:
+    """The manifest of a finished build (key order as written to ``manifest.json``)."""
+    return Manifest({
+        "format": BUILD_FORMAT, "schema_version": SCHEMA_VERSION, "software": software,
+        "dataset": {"version": version, "dataroot_name": dataroot.name},
+        "config": config.to_dict(), "config_sha256": config.sha256(),
+        "splits": list(want_splits), "skip_invalid": bool(skip_invalid),
+        "counts": {
+            "scenes": len(shards), "samples": sum(e.samples for e in shards),
+            "points": sum(e.points for e in shards),
+            "instances": sum(e.instances for e in shards),
+            "dropped_nan_points": sum(e.dropped_nan_points for e in shards),
+            "skipped_samples": len(skipped),
+            "input_bytes": sum(e.input_bytes for e in shards),
+            "shard_bytes": sum(e.bytes for e in shards),
+        },
+        "infos": [e.to_json() for e in infos], "shards": [e.to_json() for e in shards], "skipped_samples": skipped,
+    })
+
+
 def _build_locked(dataroot: Path, version: str, out: Path, config: BuildConfig, ex: ExecutorConfig,
                   want_splits: list[str], ident: dict[str, Any], *, resume: bool, replace: bool,
                   skip_invalid: bool, progress: ProgressFn | None) -> Manifest:
     """The build of :func:`build_infos` into ``out``, whose lock the caller holds. ``replace``: ``out``
     holds a build of another config, removed before the first write."""
+    plans, pre = _plan_and_check(dataroot, version, config, want_splits, skip_invalid, progress)
+    software = _software()
+    # From here on we write: first the state (it marks the folder as an unfinished build of this config).
+    if replace:
+        _remove_build(out)
+    journal = BuildJournal(out)
+    done = journal.recorded() if resume else {}
+    journal.start(ident, done, resume)
+    jp = plan_jobs(plans, pre, software, done, resume=resume, out=out, dataroot=dataroot, config=config)
+    counter = SampleCounter(jp.finished_samples, jp.total_samples, progress)
+    indexes: dict[str, ShardIndex] = {}
+
+    def record(res: SceneResult) -> None:
+        jp.digests[res.scene] = res.digest
+        if res.index is not None:
+            indexes[res.scene] = res.index
+        journal.append(JournalEntry.finished(res.scene, res.digest, jp.keys[res.scene]))
+
+    # One task per scene; a dead local worker fails the build with BrokenProcessPool (Ray retries a
+    # task whose worker or node died); finished shards are kept for --resume either way.
+    # Objects alive now (the plans, and whatever the caller holds, e.g. its own NuScenes) live through
+    # the build: freeze them so the garbage collector does not walk them again and again meanwhile.
+    gc.freeze()
+    try:
+        run_tasks(build_scene, [(job,) for job in jp.jobs], lambda _i, res: record(res), ex,
+                  on_event=counter.on_sample, preload=("nusc_flowgt.build",))
+    finally:
+        gc.unfreeze()
+
+    # Infos, then the manifest (written last: its presence marks a finished build).
+    rows_by_split, shard_entries = assemble_infos(out, jp, indexes, want_splits, progress)
+    keep = set(jp.shard_rel.values())
+    for f in (out / "shards").glob("*.zarr.zip"):
+        if f"shards/{f.name}" not in keep:
+            remove_path(f)  # a scene that no longer has a good sample
+    infos_entries = write_infos(out, rows_by_split)
+    skipped = [{"token": s.token, "scene": p.scene_name, "problems": pre.bad_samples[s.token]}
+               for p in plans for s in p.samples if s.token in pre.bad_samples]
+    manifest = make_manifest(version=version, dataroot=dataroot, config=config, software=software,
+                             want_splits=want_splits, skip_invalid=skip_invalid, shards=shard_entries,
+                             infos=infos_entries, skipped=skipped)
+    write_atomic(out / MANIFEST_NAME, (json.dumps(manifest, indent=2) + "\n").encode())
+    journal.finish()
+    return manifest
+
+
+def _plan_and_check(dataroot: Path, version: str, config: BuildConfig, want_splits: list[str], skip_invalid: bool,
+                    progress: ProgressFn | None) -> tuple[list[ScenePlan], Preflight]:
+    """Load the tables, plan every scene and check the input files (nothing is written): the plans and
+    the preflight. Raises :class:`FlowGTError` on problems with the input files unless ``skip_invalid``."""
     if progress:
         progress(BuildProgress("tables", 0, 1))
     nusc = load_nuscenes(dataroot, version)
@@ -708,133 +1021,4 @@ def _build_locked(dataroot: Path, version: str, out: Path, config: BuildConfig, 
     if pre.problems and not skip_invalid:
         raise FlowGTError(f"{len(pre.problems)} problem(s) with the input files; nothing was written. Fix them "
                           "or pass --skip-invalid to skip the affected samples:\n  " + "\n  ".join(pre.problems))
-
-    # What each scene's shard depends on besides the config: reuse a finished shard only if it matches.
-    software = _software()
-    skips = {p.scene_name: tuple(s.token for s in p.samples if s.token in pre.bad_samples) for p in plans}
-    active = [p for p in plans if len(skips[p.scene_name]) < len(p.samples)]
-    used_files = {p.scene_name: sorted({f for s in p.samples if s.token not in skips[p.scene_name]
-                                        for f in p.window_files(s)}) for p in active}
-    input_bytes = {name: int(sum(pre.file_bytes[f] for f in files)) for name, files in used_files.items()}
-
-    def key(name: str) -> dict[str, Any]:
-        return {"skip": list(skips[name]), "input_bytes": input_bytes[name], "software": software}
-
-    # From here on we write: first the state (it marks the folder as an unfinished build of this config).
-    if replace:
-        _remove_build(out)
-    partial = out / PARTIAL_DIR
-    done: dict[str, dict[str, Any]] = {}
-    if resume:
-        old = _read_json(out / MANIFEST_NAME)
-        if isinstance(old, dict):
-            for e in old.get("shards", []):
-                done[e["scene"]] = {"scene": e["scene"], DIGEST: e[DIGEST], "skip": e.get("skip", []),
-                                    "input_bytes": e.get("input_bytes"), "software": old.get("software")}
-        done.update(_journal_entries(out))
-    else:
-        remove_path(partial)
-    partial.mkdir(parents=True, exist_ok=True)
-    write_atomic(partial / "state.json", json.dumps(ident, sort_keys=True, indent=2).encode())
-    remove_path(out / MANIFEST_NAME)
-    (out / "shards").mkdir(exist_ok=True)
-    (out / "infos").mkdir(exist_ok=True)
-    for stale in list((out / "shards").glob(".tmp-*")) + list((out / "infos").glob(".tmp-*")):
-        remove_path(stale)
-    (partial / "journal.jsonl").write_text("".join(json.dumps(e, sort_keys=True) + "\n" for e in done.values()),
-                                           encoding="utf-8")
-
-    # Jobs: scenes with at least one good sample whose shard is not already finished (same inputs,
-    # same skipped samples, same software, and the file's digest as recorded).
-    shard_rel = {p.scene_name: f"shards/{p.scene_name}.zarr.zip" for p in active}
-    total_samples = sum(len(p.samples) - len(skips[p.scene_name]) for p in active)
-    jobs: list[SceneJob] = []
-    finished_samples = 0
-    sha: dict[str, str] = {}
-    for p in active:
-        path = out / shard_rel[p.scene_name]
-        e = done.get(p.scene_name)
-        if (resume and e is not None and path.is_file() and all(e.get(k) == v for k, v in key(p.scene_name).items())
-                and file_digest(path) == e[DIGEST]):
-            sha[p.scene_name] = e[DIGEST]
-            finished_samples += len(p.samples) - len(skips[p.scene_name])
-            continue
-        jobs.append(SceneJob(plan=p, dataroot=str(dataroot), shard_path=str(path), config=config.to_dict(),
-                             skip=skips[p.scene_name]))
-    if progress:
-        progress(BuildProgress("build", finished_samples, total_samples))
-
-    indexes: dict[str, dict[str, Any]] = {}
-
-    def record(res: SceneResult) -> None:
-        sha[res.scene] = res.digest
-        if res.index is not None:
-            indexes[res.scene] = res.index
-        _append_journal(out, {"scene": res.scene, DIGEST: res.digest, **key(res.scene)})
-
-    counter = [finished_samples]
-
-    def on_sample(scene: str) -> None:
-        counter[0] += 1
-        if progress:
-            progress(BuildProgress("build", counter[0], total_samples, scene))
-
-    # One task per scene; a dead local worker fails the build with BrokenProcessPool (Ray retries a
-    # task whose worker or node died); finished shards are kept for --resume either way.
-    # Objects alive now (the plans, and whatever the caller holds, e.g. its own NuScenes) live through
-    # the build: freeze them so the garbage collector does not walk them again and again meanwhile.
-    gc.freeze()
-    try:
-        run_tasks(build_scene, [(job,) for job in jobs], lambda _i, res: record(res), ex, on_event=on_sample,
-                  preload=("nusc_flowgt.build",))
-    finally:
-        gc.unfreeze()
-
-    # Infos, then the manifest (written last: its presence marks a finished build).
-    rows_by_split: dict[str, list[dict[str, Any]]] = {s: [] for s in want_splits}
-    shard_entries = []
-    for i, p in enumerate(active):
-        rel = shard_rel[p.scene_name]
-        index = indexes.pop(p.scene_name, None) or read_shard_index(out / rel)  # read back: reused shards
-        rows = _infos_rows(p, rel, index, set(skips[p.scene_name]))
-        rows_by_split[p.split].extend(rows)
-        shard_entries.append({
-            "scene": p.scene_name, "split": p.split, "path": rel, DIGEST: sha[p.scene_name],
-            "bytes": (out / rel).stat().st_size, "samples": len(rows),
-            "points": int(index["point_count"].sum()), "instances": int(index["instance_count"].sum()),
-            "dropped_nan_points": int(index["num_dropped_points"].sum()),
-            "input_bytes": input_bytes[p.scene_name], "skip": list(skips[p.scene_name]),
-        })
-        if progress:
-            progress(BuildProgress("infos", i + 1, len(active), p.scene_name))
-    keep = set(shard_rel.values())
-    for f in (out / "shards").glob("*.zarr.zip"):
-        if f"shards/{f.name}" not in keep:
-            remove_path(f)  # a scene that no longer has a good sample
-    infos_entries = []
-    for split in want_splits:
-        rel = f"infos/{split}.parquet"
-        write_parquet_atomic(_rows_to_table(rows_by_split[split]), out / rel)
-        infos_entries.append({"split": split, "path": rel, DIGEST: file_digest(out / rel),
-                              "samples": len(rows_by_split[split])})
-    skipped = [{"token": s.token, "scene": p.scene_name, "problems": pre.bad_samples[s.token]}
-               for p in plans for s in p.samples if s.token in pre.bad_samples]
-    manifest = Manifest({
-        "format": BUILD_FORMAT, "schema_version": SCHEMA_VERSION, "software": software,
-        "dataset": {"version": version, "dataroot_name": dataroot.name},
-        "config": config.to_dict(), "config_sha256": config.sha256(),
-        "splits": want_splits, "skip_invalid": bool(skip_invalid),
-        "counts": {
-            "scenes": len(shard_entries), "samples": sum(e["samples"] for e in shard_entries),
-            "points": sum(e["points"] for e in shard_entries),
-            "instances": sum(e["instances"] for e in shard_entries),
-            "dropped_nan_points": sum(e["dropped_nan_points"] for e in shard_entries),
-            "skipped_samples": len(skipped),
-            "input_bytes": sum(e["input_bytes"] for e in shard_entries),
-            "shard_bytes": sum(e["bytes"] for e in shard_entries),
-        },
-        "infos": infos_entries, "shards": shard_entries, "skipped_samples": skipped,
-    })
-    write_atomic(out / MANIFEST_NAME, (json.dumps(manifest, indent=2) + "\n").encode())
-    remove_path(partial)
-    return manifest
+    return plans, pre

@@ -578,7 +578,9 @@ class LabelPlan:
         c = self.sweep_cells(k)
         kept = _kernels.sweep_to_W(raw, W_R_sweep, W_t_sweep, identity, c.grid, c.ny, c.key0, c.cell_box, xyz,
                                    intensity, entries)
-        self.label_into(xyz[:kept], entries[:kept], tuple(a[:kept] for a in out), box_points)
+        instance, segment, flow, flow_valid = out
+        self.label_into(xyz[:kept], entries[:kept], (instance[:kept], segment[:kept], flow[:kept], flow_valid[:kept]),
+                        box_points)
         return kept
 
     def label(self, points_W: NDArrayFloat, sweep_index: NDArrayInt,

@@ -29,7 +29,8 @@ from nusc_flowgt.io.codec import SHUFFLE_BY_ARRAY, SHUFFLE_POLICIES, UNCOMPRESSE
 from nusc_flowgt.io.durable import (SYNC_BYTES, BackgroundSync, SyncedWriter, fsync_dir, remove_path, write_atomic,
                                     write_parquet_atomic)
 from nusc_flowgt.io.pcd import advise_files, prefetch, read_pcd_bin
-from nusc_flowgt.io.shard_reader import _ALL_ROWS, DAMAGED_FILE_ERRORS, ShardFile, open_shard, read_shard_index
+from nusc_flowgt.io.shard_reader import (_ALL_ROWS, DAMAGED_FILE_ERRORS, ShardFile, ShardIndex, open_shard,
+                                         read_shard_index)
 from nusc_flowgt.io.shard_writer import ShardSampleRecord, ShardWriter
 from nusc_flowgt.io.zipstore import ZipZarrWriter, zip_data_offset
 
@@ -45,7 +46,7 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = ["BuildReader", "schema_mismatch_message", "DAMAGED_FILE_ERRORS", "ROLE_SPLITS", "ShardFile", "ShardWriter",
-           "ShardCodec", "ShardSampleRecord", "read_pcd_bin", "time_lag_seconds", "open_shard",
+           "ShardCodec", "ShardIndex", "ShardSampleRecord", "read_pcd_bin", "time_lag_seconds", "open_shard",
            "read_shard_index", "advise_files", "prefetch", "BackgroundSync", "SyncedWriter", "SYNC_BYTES",
            "write_atomic", "write_parquet_atomic", "remove_path", "fsync_dir", "SHUFFLE_BY_ARRAY", "SHUFFLE_POLICIES",
            "UNCOMPRESSED_ARRAYS", "ZipZarrWriter", "zip_data_offset", "_ALL_ROWS"]

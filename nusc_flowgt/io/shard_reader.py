@@ -5,12 +5,16 @@ from __future__ import annotations
 import json
 import struct
 import zipfile
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 
+from nusc_flowgt._types import NDArrayBool, NDArrayF32, NDArrayF64
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.io.zipstore import crc32, zip_data_offset
 from nusc_flowgt.schema import shard_arrays
@@ -25,25 +29,92 @@ def open_shard(path: Path | str) -> tuple[Any, Any]:
     return zarr.open_group(store, mode="r"), store
 
 
+NDArrayI32 = npt.NDArray[np.int32]
+NDArrayI64 = npt.NDArray[np.int64]
+
 #: The per-instance arrays of a shard's index (:func:`read_shard_index`, :attr:`ShardWriter.index`).
 INDEX_ARRAYS: Final[tuple[str, ...]] = ("boxes", "dynamic", "displacement", "annotated", "num_points")
 
 
-def read_shard_index(path: Path | str) -> dict[str, Any]:
-    """A shard's attributes and per-sample and per-instance arrays (everything but the per-point rows
-    and the per-(instance, sweep) arrays), as numpy arrays under their schema names."""
+@dataclass(frozen=True, eq=False)
+class ShardIndex(Mapping[str, Any]):
+    """A shard's attributes and its per-sample and per-instance arrays (everything but the per-point rows
+    and the per-(instance, sweep) arrays): what the build's infos are made of.
+
+    ``P`` samples, ``K`` sweeps, ``I`` instances (all samples' instances, sample by sample). Also read by
+    schema name, as a mapping ``"attrs"`` / array name -> value (the names of ``data_schema/v3/shard.json``).
+
+    Attributes:
+        attrs: the root group's attributes (``sample_tokens``, ``scene_name``, ...), as JSON reads them.
+        point_offset, point_count, instance_offset, instance_count: ``(P,)`` int64 rows of each sample.
+        num_sweeps: ``(P,)`` int32. sweep_num_points: ``(P, K)`` int32 (0 past ``num_sweeps``).
+        sweep_time_lag: ``(P, K)`` float32 s (NaN past ``num_sweeps``). num_dropped_points: ``(P,)`` int32.
+        boxes: ``(I, 7)`` float64 keyframe boxes in W. dynamic: ``(I,)`` bool. displacement: ``(I,)``
+            float64 m. annotated: ``(I,)`` bool. num_points: ``(I,)`` int32.
+    """
+
+    attrs: dict[str, Any]
+    point_offset: NDArrayI64
+    point_count: NDArrayI64
+    instance_offset: NDArrayI64
+    instance_count: NDArrayI64
+    num_sweeps: NDArrayI32
+    sweep_num_points: NDArrayI32
+    sweep_time_lag: NDArrayF32
+    num_dropped_points: NDArrayI32
+    boxes: NDArrayF64
+    dynamic: NDArrayBool
+    displacement: NDArrayF64
+    annotated: NDArrayBool
+    num_points: NDArrayI32
+
+    @property
+    def sample_tokens(self) -> list[str]:
+        """The shard's sample tokens, in shard order."""
+        return list(self.attrs["sample_tokens"])
+
+    def __getitem__(self, name: str) -> Any:
+        if name not in _INDEX_FIELDS:
+            raise KeyError(name)
+        return getattr(self, name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(_INDEX_FIELDS)
+
+    def __len__(self) -> int:
+        return len(_INDEX_FIELDS)
+
+
+#: The fields of :class:`ShardIndex`, its mapping's keys.
+_INDEX_FIELDS: Final[tuple[str, ...]] = tuple(f.name for f in fields(ShardIndex))
+
+
+def read_shard_index(path: Path | str) -> ShardIndex:
+    """The :class:`ShardIndex` of a shard file."""
     reader = ShardFile.open(path)
     try:
-        out: dict[str, Any] = {"attrs": dict(reader.attrs)}
-        for name in [spec["name"] for spec in shard_arrays("sample")] + list(INDEX_ARRAYS):
-            out[name] = reader.rows(name, 0, _ALL_ROWS)
-        return out
+        names = [spec["name"] for spec in shard_arrays("sample")] + list(INDEX_ARRAYS)
+        return ShardIndex(attrs=dict(reader.attrs), **{name: reader.rows(name, 0, _ALL_ROWS) for name in names})
     finally:
         reader.close()
 
 
 #: A ``stop`` past the end of any array (:meth:`ShardFile.rows` reads to the end).
 _ALL_ROWS: Final[int] = 1 << 62
+
+
+class ChunkLayout(NamedTuple):
+    """How one array of a shard lies in its chunks (:meth:`ShardFile.meta`).
+
+    Attributes:
+        shape: the array's shape. rows: rows per chunk (chunked along axis 0 only).
+        dtype: little-endian numpy dtype. fill: the fill value of chunks never written.
+    """
+
+    shape: tuple[int, ...]
+    rows: int
+    dtype: np.dtype
+    fill: Any
 
 
 #: The codec pipelines :class:`ShardFile` decodes itself (what :class:`ShardWriter` writes).
@@ -80,7 +151,7 @@ class ShardFile:
             self._f.close()
             raise
         self._starts: dict[str, int] = {}
-        self._meta: dict[str, tuple[tuple[int, ...], int, np.dtype, Any]] = {}
+        self._meta: dict[str, ChunkLayout] = {}
         self._blosc: dict[str, bool] = {}
         self._last: dict[str, tuple[int, np.ndarray]] = {}
         self._attrs: dict[str, Any] | None = None
@@ -129,8 +200,8 @@ class ShardFile:
             self._attrs = dict(doc.get("attributes", {}))
         return self._attrs
 
-    def meta(self, name: str) -> tuple[tuple[int, ...], int, np.dtype, Any]:
-        """``(shape, rows per chunk, dtype, fill value)`` of array ``name``."""
+    def meta(self, name: str) -> ChunkLayout:
+        """The :class:`ChunkLayout` of array ``name``."""
         if name not in self._meta:
             raw = self._bytes(f"{name}/zarr.json")
             if raw is None:
@@ -146,7 +217,7 @@ class ShardFile:
                     or doc.get("storage_transformers")):
                 raise ValueError(f"{self.path}: array {name} has a layout this reader does not decode")
             dtype = np.dtype(doc["data_type"]).newbyteorder("<")
-            self._meta[name] = (shape, chunks[0], dtype, doc.get("fill_value", 0))
+            self._meta[name] = ChunkLayout(shape, chunks[0], dtype, doc.get("fill_value", 0))
             self._blosc[name] = len(codecs) == 2
         return self._meta[name]
 

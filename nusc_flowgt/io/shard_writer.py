@@ -14,8 +14,8 @@ from nusc_flowgt._types import NDArrayF32, NDArrayInt
 from nusc_flowgt.io.chunk_stream import ChunkStream
 from nusc_flowgt.io.codec import ShardCodec
 from nusc_flowgt.io.durable import fsync_dir, remove_path
-from nusc_flowgt.io.shard_reader import INDEX_ARRAYS
-from nusc_flowgt.io.zipstore import ZipZarrWriter
+from nusc_flowgt.io.shard_reader import INDEX_ARRAYS, ShardIndex
+from nusc_flowgt.io.zipstore import ArrayMeta, ZipZarrWriter
 from nusc_flowgt.schema import SCHEMA_VERSION, SHARD_FORMAT, array_shape, shard_arrays
 
 
@@ -65,8 +65,9 @@ class ShardWriter:
                                                      codec.point_chunk, codec, _fill(spec["dtype"]))
         self.instances: dict[str, list[np.ndarray]] = {s["name"]: [] for s in shard_arrays("instance")}
         self.samples: list[ShardSampleRecord] = []
-        #: After :meth:`finish`: the shard's index (as :func:`read_shard_index` returns it).
-        self.index: dict[str, Any] | None = None
+        #: After :meth:`finish`: the shard's index (as :func:`~nusc_flowgt.io.shard_reader.read_shard_index`
+        #: reads it back from the file).
+        self.index: ShardIndex | None = None
         self.n_points = 0
         self.n_instances = 0
 
@@ -137,13 +138,13 @@ class ShardWriter:
 
         Afterwards :attr:`index` holds what :func:`read_shard_index` would read back from the file.
         """
-        meta: dict[str, tuple[tuple[int, ...], tuple[int, ...], str, Any, Any]] = {}
+        meta: dict[str, ArrayMeta] = {}
         for spec in shard_arrays("point"):
             stream = self.points[spec["name"]]
             rows = stream.finish()
-            meta[spec["name"]] = ((rows,) + stream.trailing, (self.codec.point_chunk,) + stream.trailing,
-                                  spec["dtype"], _fill(spec["dtype"]),
-                                  self.codec.zarr_codec(np.dtype(spec["dtype"]), spec["name"]))
+            meta[spec["name"]] = ArrayMeta((rows,) + stream.trailing, (self.codec.point_chunk,) + stream.trailing,
+                                           spec["dtype"], _fill(spec["dtype"]),
+                                           self.codec.zarr_codec(np.dtype(spec["dtype"]), spec["name"]))
         sizes = {"I": self.n_instances, "P": len(self.samples), "K": self.nsweeps}
         data = {name: (np.concatenate(parts) if parts else None) for name, parts in self.instances.items()}
         data.update(self._sample_arrays())
@@ -155,15 +156,16 @@ class ShardWriter:
             if arr is not None and arr.size:
                 stream.append(arr.reshape(shape))
             stream.finish()
-            meta[spec["name"]] = (shape, (self.codec.instance_chunk,) + shape[1:], spec["dtype"],
-                                  _fill(spec["dtype"]), self.codec.zarr_codec(np.dtype(spec["dtype"]), spec["name"]))
+            meta[spec["name"]] = ArrayMeta(shape, (self.codec.instance_chunk,) + shape[1:], spec["dtype"],
+                                           _fill(spec["dtype"]),
+                                           self.codec.zarr_codec(np.dtype(spec["dtype"]), spec["name"]))
         attrs = {**self.attributes, "sample_tokens": [s.token for s in self.samples]}
         self.out.put_metadata(meta, attrs)
         self.out.close()
-        self.index = {"attrs": json.loads(json.dumps(attrs)),
-                      **{name: np.asarray(data[name] if data[name] is not None else np.zeros(meta[name][0]),
-                                          dtype=meta[name][2]).reshape(meta[name][0])
-                         for name in INDEX_ARRAYS + tuple(s["name"] for s in shard_arrays("sample"))}}
+        self.index = ShardIndex(attrs=json.loads(json.dumps(attrs)), **{
+            name: np.asarray(data[name] if data[name] is not None else np.zeros(meta[name].shape),
+                             dtype=meta[name].dtype).reshape(meta[name].shape)
+            for name in INDEX_ARRAYS + tuple(s["name"] for s in shard_arrays("sample"))})
         digest = self.out.digest
         os.replace(self.tmp_zip, self.final_path)
         fsync_dir(self.final_path.parent)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import struct
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.io.durable import SyncedWriter
@@ -112,6 +112,21 @@ class _StoredZip:
         self._f.write(struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, count, count, size, start, 0))
 
 
+class ArrayMeta(NamedTuple):
+    """What the ``zarr.json`` of one array records (:meth:`ZipZarrWriter.put_metadata`).
+
+    Attributes:
+        shape: the array's shape. chunks: its chunk shape. dtype: numpy name (``"float32"``, ``"bool"``).
+        fill: the fill value. codec: the zarr ``BloscCodec``, None for an uncompressed array.
+    """
+
+    shape: tuple[int, ...]
+    chunks: tuple[int, ...]
+    dtype: str
+    fill: Any
+    codec: Any
+
+
 #: zarr's metadata documents of a set of arrays (everything but the length of axis 0), per process:
 #: zarr takes about 1 ms per array to make them; for other lengths the document is the same but
 #: for its ``shape``, and it is serialised as zarr serialises it (``json.dumps`` with zarr's indent).
@@ -142,9 +157,9 @@ class ZipZarrWriter:
     def put(self, key: str, data: bytes) -> None:
         self.zf.put(key, data)
 
-    def put_metadata(self, arrays: dict[str, tuple[tuple[int, ...], tuple[int, ...], str, Any, Any]],
+    def put_metadata(self, arrays: dict[str, ArrayMeta],
                      attributes: dict[str, Any]) -> None:
-        """Write ``zarr.json`` of the root group and of each array ``name -> (shape, chunks, dtype, fill, codec)``."""
+        """Write ``zarr.json`` of the root group and of each array ``name ->`` :class:`ArrayMeta`."""
         import zarr
         import zarr.storage
 
