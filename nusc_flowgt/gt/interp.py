@@ -248,7 +248,8 @@ def hermite(p0: NDArrayF64, p1: NDArrayF64, m0: NDArrayF64, m1: NDArrayF64, a: N
     """
     a = np.asarray(a, dtype=np.float64)[:, None]
     a2, a3 = a * a, a * a * a
-    result: NDArrayF64 = ((2 * a3 - 3 * a2 + 1) * p0 + (a3 - 2 * a2 + a) * m0 + (-2 * a3 + 3 * a2) * p1 + (a3 - a2) * m1)
+    result: NDArrayF64 = ((2 * a3 - 3 * a2 + 1) * p0 + (a3 - 2 * a2 + a) * m0 + (-2 * a3 + 3 * a2) * p1
+                          + (a3 - a2) * m1)
     return result
 
 

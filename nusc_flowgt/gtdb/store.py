@@ -342,7 +342,9 @@ def _zarr_arrays(path: Path) -> dict[str, _Segmented]:
     store = zarr.storage.ZipStore(path, mode="r")
     try:
         g = zarr.open_group(store, mode="r")
-        return {s["name"]: _Segmented([np.asarray(cast("zarr.Array[Any]", g[s["name"]])[...])], 1 << 62) for s in gtdb_arrays()}
+        # the schema's members are arrays (cast: zarr types a member as array or group)
+        return {s["name"]: _Segmented([np.asarray(cast("zarr.Array[Any]", g[s["name"]])[...])], 1 << 62)
+                for s in gtdb_arrays()}
     finally:
         store.close()
 

@@ -131,7 +131,8 @@ def write_npz(path: Path, arrays: Mapping[str, NDArrayAny]) -> None:
                 raise ValueError(f"{name}: object arrays are not allowed in the truth file")
             buf = io.BytesIO()
             # numpy 1.x stubs declare np.lib.format.write_array without annotations
-            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)  # type: ignore[no-untyped-call]
+            np.lib.format.write_array(buf, np.ascontiguousarray(arr),  # type: ignore[no-untyped-call]
+                                      allow_pickle=False)
             info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
