@@ -323,8 +323,10 @@ def cpu_config() -> FlowDetConfig:
     """Sized for a 2-core CPU: the ``tiny`` grid (+-25.6 m, 0.4 m pillars), CenterPoint's 6 class groups,
     the Point Head run per BEV cell and an Object Head on 64 points per group, 12 epochs; the offset
     term weighted 3 (so the flow is learned within this short schedule: with weight 1 it only starts to
-    fall after about 450 of its 768 steps) and the offsets of static objects held near 0 (weight 1:
-    without it the stronger offset term makes the Point Head call many static objects dynamic).
+    fall after about 450 of its 768 steps), the offsets of static objects held near 0 (weight 1:
+    without it the stronger offset term makes the Point Head call many static objects dynamic) and the
+    consistency with the Object Head weighted 3 (on the demo build, dynamic EPE 0.41x zero flow against
+    0.48x with weight 1 and 0.63x with 0).
 
     On the demo build (synthetic v1.0-mini, 128 training samples of 10 sweeps) the default schedule
     trains in about a quarter of an hour on two cores (``bench/bench_model.py`` gives the step times).
@@ -335,7 +337,7 @@ def cpu_config() -> FlowDetConfig:
         point_head="cell", object_points_per_group=64, class_groups=default.class_groups,
         nms_radius=default.nms_radius)
     return FlowDetConfig(name="cpu", grid=tiny.grid, model=model,
-                         loss=LossConfig(w_offset=3.0, w_offset_static=1.0),
+                         loss=LossConfig(w_offset=3.0, w_offset_static=1.0, w_consistency=3.0),
                          train=dataclasses.replace(tiny.train, epochs=12)).validate()
 
 
