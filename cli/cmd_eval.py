@@ -48,6 +48,8 @@ def _eval_cmd(
     if nus is not None:
         typer.echo(f"{DEVKIT_MAP_NAME} (devkit, center-distance matching): {100 * nus['mean_ap']:.2f} %, "
                    f"NDS {100 * nus['nd_score']:.2f} %")
+    elif m["detection"].get("nuscenes_note"):
+        typer.echo(f"devkit DetectionEval {m['detection']['nuscenes_note']}")
     typer.echo(f"wrote {res.files['metrics']}, {res.files['markdown']}, {res.files['pr_curves'].name}, "
                f"{res.files['epe_vs_speed'].name}")
 

@@ -43,8 +43,9 @@ def _remove_failed_run(out: Path) -> None:
 def train(
     shards: Path = typer.Option(..., "--shards", help="Build folder written by flowgt build-infos."),
     out: Path = typer.Option(..., "--out", help="Run folder (config, metrics.jsonl, checkpoints)."),
-    config: Optional[str] = typer.Option(None, "--config", help="cpu (2-core CPU sized), paper, tiny (tests) "
-                                         "or a JSON/YAML file (default cpu; on --resume the run's own config)."),
+    config: Optional[str] = typer.Option(None, "--config", help="cpu (2-core CPU sized), paper, tiny (tests), "
+                                         "second (SECOND, the paper's), second-cpu, or a JSON/YAML file "
+                                         "(default cpu; on --resume the run's own config)."),
     epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Override train.epochs."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1, help="Override train.batch_size."),
     workers: Optional[int] = typer.Option(None, "--workers", min=0, help="Override train.num_workers."),

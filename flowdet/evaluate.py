@@ -337,7 +337,14 @@ def _evaluate_into(out: Path, run: Path, shards: Path | str, split: str, version
     files["results"] = out / "results_nusc.json"
     files["results"].write_text(json.dumps({"meta": dict(RESULT_META), "results": det.results}))
     devkit, md_list = (None, None)
-    if dataroot is not None:
+    n_detections = sum(len(v) for v in det.results.values())
+    devkit_note = None
+    if dataroot is None:
+        devkit_note = "not run (give --dataroot)"
+    elif n_detections == 0:   # the devkit's DetectionEval fails on a result file without a single box
+        devkit_note = (f"not run: the model made no detection above model.score_threshold "
+                       f"({cfg.model.score_threshold}) on {split} (train longer, or lower the threshold)")
+    else:
         devkit, md_list = devkit_detection(files["results"], Path(dataroot), version, split, out / "devkit")
 
     files["pr_curves"] = plot_pr_curves(iou, out / "pr_curves.png", md_list)
@@ -355,7 +362,7 @@ def _evaluate_into(out: Path, run: Path, shards: Path | str, split: str, version
         "detection": {
             "iou": {**iou.to_dict(curves=False), "thresholds": dict(IOU_THRESHOLDS),
                     "gt_filter": "annotated, num_lidar_pts > 0, center inside the model's BEV range"},
-            "nuscenes": devkit},
+            "nuscenes": devkit, "nuscenes_note": devkit_note},
         "files": {k: p.name for k, p in files.items()},
     }
     files["metrics"] = out / "metrics.json"
@@ -381,7 +388,7 @@ def metrics_markdown(metrics: dict[str, Any], flow: FlowEvaluation) -> str:
         parts += [f"### Detection: {DEVKIT_MAP_NAME} (nuScenes devkit DetectionEval)", "",
                   devkit_md(m["detection"]["nuscenes"], DEVKIT_CONFIG)]
     else:
-        parts += ["Detection by the devkit: not run (give --dataroot).", ""]
+        parts += [f"Detection by the devkit: {m['detection'].get('nuscenes_note') or 'not run'}.", ""]
     parts += ["### Details", "", flow.model.to_markdown("Scene flow, model"),
               flow.zero_flow.to_markdown("Scene flow, zero-flow baseline")]
     return "\n".join(parts)

@@ -173,3 +173,26 @@ def test_flow_verdict_says_plainly_when_the_model_is_no_better_than_zero_flow() 
     assert "beats zero flow" in flow_verdict(side(0.2), side(0.8)) and "75 % lower" in flow_verdict(side(0.2), side(0.8))
     assert "not compared" in flow_verdict(side(float("nan"), 0), side(float("nan"), 0))
 
+
+
+def test_eval_without_a_single_detection_skips_the_devkit_with_a_note(run: Path, build: Path,
+                                                                     synthetic_mini: Path, tmp_path: Path) -> None:
+    """The devkit's DetectionEval fails on a result file without boxes: eval says why and goes on."""
+    import shutil
+
+    from cli.flowdet import app
+
+    quiet_run = tmp_path / "run"
+    shutil.copytree(run, quiet_run)
+    cfg = json.loads((quiet_run / "config.json").read_text())
+    cfg["model"]["score_threshold"] = 1.01            # sigmoid scores never reach it: no detection at all
+    (quiet_run / "config.json").write_text(json.dumps(cfg))
+    ev = tmp_path / "ev"
+    res = CliRunner().invoke(app, ["eval", "--run", str(quiet_run), "--shards", str(build), "--dataroot",
+                                   str(synthetic_mini), "--out", str(ev), "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert "no detection above model.score_threshold (1.01)" in res.output
+    m = json.loads((ev / "metrics.json").read_text())
+    assert m["detection"]["nuscenes"] is None and "no detection" in m["detection"]["nuscenes_note"]
+    assert all(len(v) == 0 for v in json.loads((ev / "results_nusc.json").read_text())["results"].values())
+    assert "no detection above" in (ev / "metrics.md").read_text()
