@@ -235,7 +235,8 @@ def plot_pr_curves(iou: IoUAPMetrics, png: Path, devkit_md: Any = None, devkit_t
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower left")
+        if ax.get_legend_handles_labels()[0]:      # no curve (no detection): no legend
+            ax.legend(fontsize=7, loc="lower left")
     for ax in axes[1]:
         ax.set_xlabel("recall")
     for ax in axes[:, 0]:
