@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from _gt_samples import make_synthetic_sample
-from flowdet.config import tiny_config
+from flowdet.config import FlowDetConfig, tiny_config
 from flowdet.data import collate
 from flowdet.geometry import quat_to_rotmat
 from flowdet.losses import (FlowDetLoss, box_regression_loss, focal_heatmap_loss, lovasz_softmax,
@@ -128,6 +128,15 @@ def test_object_terms_zero_for_the_gt_transform_and_frobenius_for_a_wrong_rotati
     assert terms["obj_reconstruction"].item() > 0
 
 
+def _weighted_total(cfg: FlowDetConfig, logs: dict[str, float]) -> float:
+    """The loss terms of ``logs`` weighted by hand (all but ``offset_static``; consistency at full weight)."""
+    lc = cfg.loss
+    return (lc.w_heatmap * logs["heatmap"] + lc.w_box * logs["box"] + lc.w_seg_ce * logs["seg_ce"]
+            + lc.w_lovasz * logs["lovasz"] + lc.w_offset * logs["offset"]
+            + lc.w_consistency * logs["consistency"] + lc.w_obj_translation * logs["obj_translation"]
+            + lc.w_obj_rotation * logs["obj_rotation"] + lc.w_obj_reconstruction * logs["obj_reconstruction"])
+
+
 def test_total_loss_is_the_weighted_sum_and_backpropagates() -> None:
     rng = np.random.default_rng(1)
     batch = collate([make_synthetic_sample(rng, token="a"), make_synthetic_sample(rng, token="b")])
@@ -136,11 +145,7 @@ def test_total_loss_is_the_weighted_sum_and_backpropagates() -> None:
     out = model(batch)
     total, logs = FlowDetLoss(cfg)(model, out, batch)
     lc = cfg.loss
-    expected = (lc.w_heatmap * logs["heatmap"] + lc.w_box * logs["box"] + lc.w_seg_ce * logs["seg_ce"]
-                + lc.w_lovasz * logs["lovasz"] + lc.w_offset * logs["offset"]
-                + lc.w_consistency * logs["consistency"] + lc.w_obj_translation * logs["obj_translation"]
-                + lc.w_obj_rotation * logs["obj_rotation"] + lc.w_obj_reconstruction * logs["obj_reconstruction"])
-    assert logs["total"] == pytest.approx(expected, rel=1e-5)
+    assert logs["total"] == pytest.approx(_weighted_total(cfg, logs), rel=1e-5)
     # offset term: mean over GT-dynamic points of sum_xyz smooth-L1(o, flow)
     rows = out.point_rows
     dyn = (batch.segment[rows] == 2) & batch.flow_valid[rows]
@@ -168,10 +173,5 @@ def test_offset_term_on_static_foreground_points_is_weighted_in_only_when_asked(
     assert static.sum() > 0
     manual = smooth_l1(out.offset[static], batch.flow[rows][static], cfg.loss.smooth_l1_beta).sum(1).mean()
     assert logs["offset_static"] == pytest.approx(manual.item(), rel=1e-5)
-    lc = cfg.loss
-    expected = (lc.w_heatmap * logs["heatmap"] + lc.w_box * logs["box"] + lc.w_seg_ce * logs["seg_ce"]
-                + lc.w_lovasz * logs["lovasz"] + lc.w_offset * logs["offset"] + 2.5 * logs["offset_static"]
-                + lc.w_consistency * logs["consistency"] + lc.w_obj_translation * logs["obj_translation"]
-                + lc.w_obj_rotation * logs["obj_rotation"] + lc.w_obj_reconstruction * logs["obj_reconstruction"])
-    assert logs["total"] == pytest.approx(expected, rel=1e-5)
+    assert logs["total"] == pytest.approx(_weighted_total(cfg, logs) + 2.5 * logs["offset_static"], rel=1e-5)
     total.backward()

@@ -1,7 +1,6 @@
 """flowdet training: overfitting one sample, exact resume, run-folder rules."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +10,7 @@ import torch
 from nusc_flowgt.errors import FlowGTError
 
 from _gt_samples import make_synthetic_sample
+from _runs import train_steps
 from flowdet.config import apply_overrides, tiny_config
 from flowdet.data import ListSource, collate
 from flowdet.predict import load_run
@@ -20,11 +20,6 @@ from flowdet.train import load_checkpoint, train
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def _steps(run: Path) -> list[dict]:
-    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()
-            if json.loads(line)["event"] == "step"]
-
-
 def test_overfit_one_sample(tmp_path: Path) -> None:
     """Total loss falls >= 80 %; the predicted flow's EPE on dynamic points < half the zero-flow EPE."""
     steps = 100
@@ -32,7 +27,7 @@ def test_overfit_one_sample(tmp_path: Path) -> None:
     cfg = apply_overrides(tiny_config(), ["train.epochs=1", "train.batch_size=1", "data.augment=false",
                                           "train.lr_max=0.003"])
     train(cfg, ListSource([sample] * steps), tmp_path / "run", progress=False)
-    log = _steps(tmp_path / "run")
+    log = train_steps(tmp_path / "run")
     assert len(log) == steps
     first, last = log[0]["total"], np.mean([r["total"] for r in log[-5:]])
     assert last <= 0.2 * first, (first, last)
@@ -75,7 +70,7 @@ def test_resume_is_exact(tmp_path: Path) -> None:
         assert torch.equal(a["model"][k], b["model"][k]), k
     for sa, sb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
         assert all(torch.equal(sa[n], sb[n]) for n in sa)
-    la, lb = _steps(tmp_path / "full"), _steps(tmp_path / "part")
+    la, lb = train_steps(tmp_path / "full"), train_steps(tmp_path / "part")
     assert [r["global_step"] for r in lb] == list(range(1, 7))
     assert [r["total"] for r in la] == [r["total"] for r in lb]
     assert [r["lr"] for r in la] == [r["lr"] for r in lb]

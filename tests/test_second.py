@@ -17,7 +17,8 @@ from flowdet.model import FlowDet
 from flowdet.model.pillars import scale_points
 from flowdet.model.voxel import MeanVFE, VoxelGrid, voxelize
 from flowdet.predict import load_run
-from _gt_samples import make_synthetic_sample  # tests/ is on sys.path under pytest
+from _gt_samples import make_synthetic_sample
+from _runs import train_steps  # tests/ is on sys.path under pytest
 from flowdet.train import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -98,11 +99,6 @@ def test_second_forward_shapes_and_gradients() -> None:
     assert torch.allclose(canvas[0], canvas[1], atol=1e-5)
 
 
-def _steps(run: Path) -> list[dict]:
-    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()
-            if json.loads(line)["event"] == "step"]
-
-
 def test_second_overfits_one_sample(tmp_path: Path) -> None:
     """Total loss falls >= 80 %; the predicted flow's EPE on dynamic points < half the zero-flow EPE."""
     steps = 100
@@ -114,7 +110,7 @@ def test_second_overfits_one_sample(tmp_path: Path) -> None:
         "model.upsample_filters=[32,32]", f"model.class_groups={json.dumps([list(DETECTION_CLASSES)])}",
         "model.nms_radius=[1.0]"])
     train(cfg, ListSource([sample] * steps), tmp_path / "run", progress=False)
-    log = _steps(tmp_path / "run")
+    log = train_steps(tmp_path / "run")
     assert len(log) == steps
     first, last = log[0]["total"], np.mean([r["total"] for r in log[-5:]])
     print(f"SECOND overfit: total loss {first:.3f} -> {last:.3f}")
