@@ -10,9 +10,9 @@ import torch
 from nusc_flowgt.errors import FlowGTError
 
 from _gt_samples import make_synthetic_sample
-from _runs import train_steps
+from _runs import overfit_one_sample, train_steps
 from flowdet.config import apply_overrides, tiny_config
-from flowdet.data import ListSource, collate
+from flowdet.data import ListSource
 from flowdet.predict import load_run
 from flowdet.train import load_checkpoint, train
 
@@ -26,20 +26,8 @@ def test_overfit_one_sample(tmp_path: Path) -> None:
     sample = make_synthetic_sample(np.random.default_rng(1), num_objects=5, num_background=3000)
     cfg = apply_overrides(tiny_config(), ["train.epochs=1", "train.batch_size=1", "data.augment=false",
                                           "train.lr_max=0.003"])
-    train(cfg, ListSource([sample] * steps), tmp_path / "run", progress=False)
-    log = train_steps(tmp_path / "run")
-    assert len(log) == steps
-    first, last = log[0]["total"], np.mean([r["total"] for r in log[-5:]])
+    first, last, epe, zero_epe, _ = overfit_one_sample(cfg, sample, steps, tmp_path / "run")
     assert last <= 0.2 * first, (first, last)
-
-    _, model = load_run(tmp_path / "run")          # eval mode, weights from last.pt
-    with torch.no_grad():
-        out = model(collate([sample]))
-    flow = out.full_flow(len(sample.points)).numpy()
-    dyn = (sample.segment == 2) & sample.flow_valid
-    assert dyn.sum() > 500
-    epe = np.linalg.norm(flow[dyn] - sample.flow[dyn], axis=1).mean()
-    zero_epe = np.linalg.norm(sample.flow[dyn], axis=1).mean()
     assert epe < 0.5 * zero_epe, (epe, zero_epe)
 
 

@@ -12,14 +12,12 @@ from nusc_flowgt.constants import DETECTION_CLASSES
 from nusc_flowgt.errors import FlowGTError
 
 from flowdet.config import GridConfig, apply_overrides, load_config
-from flowdet.data import ListSource, collate
+from flowdet.data import collate
 from flowdet.model import FlowDet
 from flowdet.model.pillars import scale_points
 from flowdet.model.voxel import MeanVFE, VoxelGrid, voxelize
-from flowdet.predict import load_run
 from _gt_samples import make_synthetic_sample
-from _runs import train_steps  # tests/ is on sys.path under pytest
-from flowdet.train import train
+from _runs import overfit_one_sample  # tests/ is on sys.path under pytest
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -109,22 +107,10 @@ def test_second_overfits_one_sample(tmp_path: Path) -> None:
         "model.sparse_channels=[8,16,32,32]", "model.sparse_out_channels=32", "model.backbone_filters=[32,64]",
         "model.upsample_filters=[32,32]", f"model.class_groups={json.dumps([list(DETECTION_CLASSES)])}",
         "model.nms_radius=[1.0]"])
-    train(cfg, ListSource([sample] * steps), tmp_path / "run", progress=False)
-    log = train_steps(tmp_path / "run")
-    assert len(log) == steps
-    first, last = log[0]["total"], np.mean([r["total"] for r in log[-5:]])
+    first, last, epe, zero_epe, model = overfit_one_sample(cfg, sample, steps, tmp_path / "run")
     print(f"SECOND overfit: total loss {first:.3f} -> {last:.3f}")
     assert last <= 0.2 * first, (first, last)
-
-    _, model = load_run(tmp_path / "run")          # eval mode, weights from last.pt
     assert model.cfg.model.backbone == "second"
-    with torch.no_grad():
-        out = model(collate([sample]))
-    flow = out.full_flow(len(sample.points)).numpy()
-    dyn = (sample.segment == 2) & sample.flow_valid
-    assert dyn.sum() > 500
-    epe = np.linalg.norm(flow[dyn] - sample.flow[dyn], axis=1).mean()
-    zero_epe = np.linalg.norm(sample.flow[dyn], axis=1).mean()
     print(f"SECOND overfit: dynamic EPE {epe:.3f} m, zero flow {zero_epe:.3f} m")
     assert epe < 0.5 * zero_epe, (epe, zero_epe)
 
