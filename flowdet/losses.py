@@ -160,7 +160,7 @@ class FlowDetLoss:
         valid_rows = torch.nonzero(batch.flow_valid[rows], as_tuple=False).squeeze(1)
         seg_t = seg_all[valid_rows]
         dyn = valid_rows[seg_t == int(Segment.DYNAMIC_FG)]
-        static = valid_rows[seg_t == int(Segment.STATIC_FG)]
+        static = valid_rows[seg_t == int(Segment.STATIC_FG)] if self.lc.w_offset_static > 0 else None
         n_seg = self.lc.seg_points
         if 0 < n_seg < seg_t.numel():   # a random subset (torch's global generator) estimates both terms
             keep = torch.randperm(seg_t.numel(), device=seg_t.device)[:n_seg]
@@ -169,15 +169,10 @@ class FlowDetLoss:
         w = torch.tensor(self.lc.seg_class_weights, device=logits.device, dtype=logits.dtype)
         ce = F.cross_entropy(logits, seg_t, weight=w) if seg_t.numel() else logits.sum() * 0.0
         lov = lovasz_softmax(torch.softmax(logits, dim=1), seg_t)
+        terms = {"seg_ce": ce, "lovasz": lov, "offset": self._offset_term(out, batch, dyn)}
+        if static is not None:
+            terms["offset_static"] = self._offset_term(out, batch, static)
         beta = self.lc.smooth_l1_beta
-        if dyn.numel():
-            offset = smooth_l1(out.offset[dyn], batch.flow[rows[dyn]], beta).sum(1).mean()
-        else:
-            offset = out.offset.sum() * 0.0
-        terms = {"seg_ce": ce, "lovasz": lov, "offset": offset}
-        if self.lc.w_offset_static > 0:
-            terms["offset_static"] = (smooth_l1(out.offset[static], batch.flow[rows[static]], beta).sum(1).mean()
-                                      if static.numel() else out.offset.sum() * 0.0)
         if out.objects is not None:
             obj = out.objects
             g = obj.groups
@@ -189,6 +184,14 @@ class FlowDetLoss:
             terms["consistency"] = (smooth_l1(corrected, moved, beta).sum(1).mean() if g.point_rows.numel()
                                     else out.offset.sum() * 0.0)
         return terms
+
+    def _offset_term(self, out: FlowDetOutput, batch: Batch, sel: Tensor) -> Tensor:
+        """Mean over the in-range points ``sel`` (indices into ``out.point_rows``) of
+        sum_xyz smooth-L1(o, GT flow); 0 (with a gradient path) when ``sel`` is empty."""
+        assert out.offset is not None
+        if not sel.numel():
+            return out.offset.sum() * 0.0
+        return smooth_l1(out.offset[sel], batch.flow[out.point_rows[sel]], self.lc.smooth_l1_beta).sum(1).mean()
 
     def object_terms(self, out: FlowDetOutput, batch: Batch) -> dict[str, Tensor]:
         """Object Head: translation, rotation (Frobenius) and reconstruction, averaged over local groups."""
