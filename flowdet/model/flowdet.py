@@ -83,18 +83,15 @@ class FlowDet(nn.Module):
         cfg.validate()
         m = cfg.model
         self.cfg = cfg
-        r = cfg.grid.point_range
-        dx, dy, nx, ny = cfg.canvas
-        s = m.out_stride
-        self.grid = BEVGrid(r[0], r[1], r[2], r[3], r[4], r[5], dx, dy, nx, ny)             # the canvas
-        self.bev_grid = BEVGrid(r[0], r[1], r[2], r[3], r[4], r[5], dx * s, dy * s, nx // s, ny // s)
+        self.grid = BEVGrid.from_config(cfg)                          # the canvas
+        self.bev_grid = BEVGrid.from_config(cfg, m.out_stride)
         self.class_groups = [[DETECTION_CLASSES.index(c) for c in grp] for grp in m.class_groups]
         self.backbone_kind = m.backbone
         if m.backbone == "second":
             self.voxel_grid = VoxelGrid.from_config(cfg.grid)
             self.sparse_encoder = SECONDEncoder(self.voxel_grid, m.sparse_channels, m.sparse_blocks,
                                                 m.sparse_xy_strides, m.sparse_out_channels, normalize=m.input_norm)
-            assert (self.sparse_encoder.ny, self.sparse_encoder.nx) == (ny, nx)
+            assert (self.sparse_encoder.ny, self.sparse_encoder.nx) == (self.grid.ny, self.grid.nx)
             c_canvas = self.sparse_encoder.out_channels
         else:
             self.pfn = PillarFeatureNet(self.grid, m.pfn_channels, normalize=m.input_norm)

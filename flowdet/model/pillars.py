@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from flowdet.config import GridConfig
+from flowdet.config import FlowDetConfig
 from flowdet.model.layers import LinearBNReLU
 from flowdet.model.ops import segment_max, segment_mean
 
@@ -49,11 +49,12 @@ class BEVGrid:
     ny: int
 
     @classmethod
-    def from_config(cls, grid: GridConfig, stride: int = 1) -> "BEVGrid":
-        """The pillar grid (``stride`` 1) or a coarser one with cells ``stride`` pillars wide."""
-        r = grid.point_range
-        return cls(r[0], r[1], r[2], r[3], r[4], r[5], grid.pillar_size[0] * stride,
-                   grid.pillar_size[1] * stride, grid.nx // stride, grid.ny // stride)
+    def from_config(cls, cfg: FlowDetConfig, stride: int = 1) -> "BEVGrid":
+        """The canvas grid (:attr:`FlowDetConfig.canvas`: the pillar grid, or SECOND's strided voxel
+        grid; ``stride`` 1) or a coarser one with cells ``stride`` canvas cells wide."""
+        r = cfg.grid.point_range
+        dx, dy, nx, ny = cfg.canvas
+        return cls(r[0], r[1], r[2], r[3], r[4], r[5], dx * stride, dy * stride, nx // stride, ny // stride)
 
     def in_range(self, xyz: Tensor) -> Tensor:
         """``(P,)`` bool: inside the point range (half-open in x, y, z)."""
