@@ -472,9 +472,7 @@ class GroupStats:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (NaN -> None)."""
-        d = dataclasses.asdict(self)
-        d["valid_pct"] = self.valid_pct
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+        return _json_ready({**dataclasses.asdict(self), "valid_pct": self.valid_pct})
 
 
 @dataclass(frozen=True)
@@ -484,15 +482,19 @@ class FgStats:
     Attributes:
         gt_fg: points the GT assigns to instances of the class. true_pos: of those, truly foreground
             (an object of any class). true_fg: truly foreground points of the class. found: of
-            those, GT foreground. false_ground: GT foreground points (of the class's instances) that
-            are truly ground or static structure (``background``): ``gt_fg - true_pos``.
+            those, GT foreground.
     """
 
     gt_fg: int
     true_pos: int
     true_fg: int
     found: int
-    false_ground: int
+
+    @property
+    def false_ground(self) -> int:
+        """GT foreground points (of the class's instances) that are truly ground or static structure
+        (``background``): ``gt_fg - true_pos``."""
+        return self.gt_fg - self.true_pos
 
     @property
     def precision(self) -> float:
@@ -506,9 +508,13 @@ class FgStats:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (NaN -> None)."""
-        d: dict[str, Any] = dataclasses.asdict(self)
-        d.update(precision=self.precision, recall=self.recall)
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+        return _json_ready({**dataclasses.asdict(self), "false_ground": self.false_ground,
+                            "precision": self.precision, "recall": self.recall})
+
+
+def _json_ready(d: dict[str, Any]) -> dict[str, Any]:
+    """``d`` with non-finite floats as None (JSON has no NaN)."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
 def _fmt(x: float, spec: str = ".4f") -> str:
@@ -584,7 +590,7 @@ class AuditResult:
         obj[list(OBJECT_CODES)] = True
         m = self.fg_matrix
         return FgStats(gt_fg=int(m[sel].sum()), true_pos=int(m[sel][:, obj].sum()), true_fg=int(m[:, sel].sum()),
-                       found=int(m[obj][:, sel].sum()), false_ground=int(m[sel, BACKGROUND_CLASS].sum()))
+                       found=int(m[obj][:, sel].sum()))
 
     def foreground_by_class(self) -> list[tuple[str, FgStats]]:
         """Rows ``(class, stats)``: each object class with points (GT or true), then ``all``."""
