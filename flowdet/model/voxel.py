@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from flowdet.config import GridConfig
-from flowdet.model.ops import segment_count, segment_mean
+from flowdet.model.ops import segment_count, segment_sum
 from flowdet.model.pillars import scale_points
 from flowdet.model.sparse import SparseTensor
 
@@ -117,7 +117,7 @@ class MeanVFE(nn.Module):
             a :class:`SparseTensor` with ``(V, 5)`` features over ``(nz, ny, nx)``.
         """
         vox = voxelize(points[:, :3], batch, self.grid)
-        mean = segment_mean(points[:, :5], vox.point_voxel, vox.keys.numel())
+        mean = segment_sum(points[:, :5], vox.point_voxel, vox.keys.numel()) / vox.counts[:, None]  # counts >= 1
         if self.normalize:
             mean = scale_points(mean)
         out = SparseTensor(mean, vox.indices, self.grid.shape, batch_size)
