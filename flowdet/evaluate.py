@@ -362,7 +362,8 @@ def _evaluate_into(out: Path, run: Path, shards: Path | str, split: str, version
             "model": flow.model.to_dict(), "zero_flow": flow.zero_flow.to_dict()},
         "detection": {
             "iou": {**iou.to_dict(curves=False), "thresholds": dict(IOU_THRESHOLDS),
-                    "gt_filter": "annotated, num_lidar_pts > 0, center inside the model's BEV range"},
+                    "gt_filter": "of a detection class (not ignore), annotated, num_lidar_pts > 0, center "
+                                 "inside the model's BEV range"},
             "nuscenes": devkit, "nuscenes_note": devkit_note},
         "files": {k: p.name for k, p in files.items()},
     }
