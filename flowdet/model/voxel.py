@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from flowdet.config import GridConfig
 from flowdet.model.ops import segment_count, segment_sum
 from flowdet.model.pillars import scale_points
-from flowdet.model.sparse import SparseTensor
+from flowdet.model.sparse import SparseTensor, linear_keys
 
 
 @dataclass(frozen=True)
@@ -81,8 +81,7 @@ def voxelize(xyz: Tensor, batch: Tensor, grid: VoxelGrid) -> Voxels:
         batch: ``(P,)`` int64 sample of each point.
         grid: the voxel grid.
     """
-    c = grid.coords(xyz)
-    keys = ((batch * grid.nz + c[:, 0]) * grid.ny + c[:, 1]) * grid.nx + c[:, 2]
+    keys = linear_keys(torch.cat([batch[:, None], grid.coords(xyz)], dim=1), grid.shape)
     uniq, inverse = torch.unique(keys, return_inverse=True)
     vol = grid.nz * grid.ny * grid.nx
     indices = torch.stack([uniq // vol, (uniq // (grid.ny * grid.nx)) % grid.nz,
