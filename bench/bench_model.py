@@ -176,15 +176,14 @@ def sparse_vs_dense(cfg_name: str, batch: Any, device: torch.device, reps: int, 
     submanifold layer of a stage after the first reuses it; its build time is reported apart."""
     import torch.nn.functional as F
 
+    from flowdet.model.pillars import BEVGrid
     from flowdet.model.sparse import SubMConv3d, submanifold_rulebook
     from flowdet.model.voxel import MeanVFE, VoxelGrid
 
     cfg = load_config(cfg_name)
     grid = VoxelGrid.from_config(cfg.grid)
     pts = batch.points.to(device)
-    r = cfg.grid.point_range
-    keep = ((pts[:, 0] >= r[0]) & (pts[:, 0] < r[3]) & (pts[:, 1] >= r[1]) & (pts[:, 1] < r[4])
-            & (pts[:, 2] >= r[2]) & (pts[:, 2] < r[5]))
+    keep = BEVGrid.from_config(cfg).in_range(pts[:, :3])
     vox = MeanVFE(grid)(pts[keep], batch.point_batch.to(device)[keep], batch.batch_size)
     gen = torch.Generator().manual_seed(0)
     feats = torch.randn(vox.features.shape[0], channels, generator=gen).to(device)
