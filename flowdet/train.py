@@ -23,7 +23,7 @@ import time
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -36,6 +36,7 @@ from nusc_flowgt.progress import progress_bar
 from flowdet.augment import GTSampler
 from flowdet.config import FlowDetConfig, config_from_dict
 from flowdet.data import FlowDetDataset, SampleSource, collate
+from flowdet.distributed import DistContext
 from flowdet.distributed import context as dist_context
 from flowdet.distributed import describe, make_sampler, training_setup, wrap_model
 from flowdet.losses import FlowDetLoss
@@ -167,6 +168,97 @@ def train(cfg: FlowDetConfig, source: SampleSource, run_dir: str | Path, *, devi
             tud.fill_uninitialized_memory = was[2]
 
 
+class RunFolder:
+    """The files of one run folder and the rules for writing it.
+
+    ``config.json`` (the whole config), ``metrics.jsonl`` (one JSON object per step and per epoch),
+    ``train_setup.json``, ``last.pt`` (the newest checkpoint) and ``checkpoints/epoch_NNN.pt`` (the
+    newest ``keep`` epoch checkpoints). Only the main process writes (rank 0 under torchrun).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.last = self.path / "last.pt"
+        self.metrics = self.path / "metrics.jsonl"
+        self.checkpoints = self.path / "checkpoints"
+
+    def check(self, cfg: FlowDetConfig, resume: bool) -> None:
+        """Refuse a resume whose config differs from the run's, and a new run into a used folder."""
+        if resume:
+            saved = read_run_config(self.path)
+            if saved.to_dict() != cfg.to_dict():
+                raise FlowGTError(f"{self.path / 'config.json'} differs from the config given; resume with the "
+                                  "run's own config (omit --config) or train into a new --out")
+        elif self.last.exists():
+            raise FlowGTError(f"{self.path} already holds a run ({self.last}); pass --resume to continue it or "
+                              "choose another --out")
+
+    def create(self, cfg: FlowDetConfig) -> None:
+        """Make the folder and write ``config.json``."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.checkpoints.mkdir(exist_ok=True)
+        (self.path / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+
+    def write_setup(self, setup: dict[str, Any]) -> None:
+        """Write ``train_setup.json`` (world size, batch sizes, steps, LR schedule)."""
+        (self.path / "train_setup.json").write_text(json.dumps(setup, indent=2) + "\n")
+
+    def save(self, ckpt: dict[str, Any], epoch: int | None, keep: int) -> None:
+        """Write ``last.pt``; with ``epoch`` also ``checkpoints/epoch_NNN.pt``, keeping the newest ``keep``."""
+        _atomic_save(ckpt, self.last)
+        if epoch is not None:
+            _atomic_save(ckpt, self.checkpoints / f"epoch_{epoch:03d}.pt")
+            files = sorted(self.checkpoints.glob("epoch_*.pt"))
+            for old in files[:max(0, len(files) - keep)]:
+                old.unlink()
+
+
+@dataclass
+class _Training:
+    """What one training holds: the model (``net`` is what is called: ``model`` wrapped for
+    data parallelism, or ``model`` itself), its optimizer and one-cycle schedule, and the position."""
+
+    model: FlowDet
+    net: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.OneCycleLR
+    state: TrainProgress
+    steps_per_epoch: int
+    total_steps: int
+
+    def checkpoint(self, cfg: FlowDetConfig, rng_ranks: list[dict[str, Any]], world_size: int) -> dict[str, Any]:
+        """The checkpoint of this moment (``rng_ranks``: every rank's RNG states, by rank)."""
+        return {"version": CHECKPOINT_VERSION, "config": cfg.to_dict(), "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "progress": vars(self.state).copy(), "rng": rng_ranks[0], "rng_ranks": rng_ranks,
+                "world_size": world_size}
+
+    def restore(self, ckpt: dict[str, Any]) -> None:
+        """Load the model, optimizer, schedule and position of ``ckpt`` (RNG states: the caller)."""
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.state = TrainProgress(**ckpt["progress"])
+
+
+def _start_training(cfg: FlowDetConfig, n_samples: int, ctx: DistContext, dev: torch.device) -> tuple[_Training, bool]:
+    """A new model (seeded), its AdamW optimizer and one-cycle schedule over the run's steps.
+
+    Returns the training and whether SyncBatchNorm is used.
+    """
+    tc = cfg.train
+    model = build_model(cfg, dev)
+    net, sync_bn = wrap_model(model, ctx, dev)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr_max / tc.div_factor,
+                                  weight_decay=tc.weight_decay, betas=(0.95, 0.99))
+    spe = steps_per_epoch(ctx.samples_per_rank(n_samples), tc.batch_size)
+    total = spe * tc.epochs
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=tc.lr_max, total_steps=total, pct_start=tc.pct_start, div_factor=tc.div_factor,
+        final_div_factor=tc.final_div_factor, base_momentum=0.85, max_momentum=0.95)
+    return _Training(model, net, optimizer, scheduler, TrainProgress(), spe, total), sync_bn
+
+
 def _train(cfg: FlowDetConfig, source: SampleSource, run_dir: str | Path, *, device: str,
            resume: bool, max_steps: int | None, gt_sampler: GTSampler | None,
            progress: bool) -> TrainProgress:
@@ -185,60 +277,28 @@ def _train(cfg: FlowDetConfig, source: SampleSource, run_dir: str | Path, *, dev
     Returns:
         Where the run stopped.
     """
-    run = Path(run_dir)
+    run = RunFolder(run_dir)
     ctx = dist_context()                       # one process, or this rank of a torchrun job
     dev = ctx.device(resolve_device(device))
     tc = cfg.train
     if len(source) == 0:
         raise FlowGTError("the training split has no samples; check --shards and --split")
-    last = run / "last.pt"
-    if resume:
-        saved = read_run_config(run)
-        if saved.to_dict() != cfg.to_dict():
-            raise FlowGTError(f"{run / 'config.json'} differs from the config given; resume with the run's "
-                              "own config (omit --config) or train into a new --out")
-    elif last.exists():
-        raise FlowGTError(f"{run} already holds a run ({last}); pass --resume to continue it or choose another --out")
+    run.check(cfg, resume)
     ctx.barrier()                              # every rank has checked the folder before rank 0 writes
     if ctx.is_main:
-        run.mkdir(parents=True, exist_ok=True)
-        (run / "checkpoints").mkdir(exist_ok=True)
-        (run / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
-
-    model = build_model(cfg, dev)
-    net, sync_bn = wrap_model(model, ctx, dev)  # `net` is called; `model` is saved and given to the loss
-    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr_max / tc.div_factor,
-                                  weight_decay=tc.weight_decay, betas=(0.95, 0.99))
-    spe = steps_per_epoch(ctx.samples_per_rank(len(source)), tc.batch_size)
-    total = spe * tc.epochs
-    scheduler = torch.optim.lr_scheduler.OneCycleLR(
-        optimizer, max_lr=tc.lr_max, total_steps=total, pct_start=tc.pct_start, div_factor=tc.div_factor,
-        final_div_factor=tc.final_div_factor, base_momentum=0.85, max_momentum=0.95)
-    state = TrainProgress()
-    metrics_path = run / "metrics.jsonl"
+        run.create(cfg)
+    tr, sync_bn = _start_training(cfg, len(source), ctx, dev)
     if resume:
-        ckpt = load_checkpoint(last)
-        if int(ckpt.get("world_size", 1)) != ctx.world_size:
-            raise FlowGTError(f"{last} was written by a run of {ckpt.get('world_size', 1)} process(es), this one has "
-                              f"{ctx.world_size}: resume with the same torchrun --nproc-per-node (the epoch "
-                              "position counts per-process batches)")
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        state = TrainProgress(**ckpt["progress"])
-        ranks = ckpt.get("rng_ranks")
-        _set_rng_state(ranks[ctx.rank] if ranks else ckpt["rng"], dev if ctx.enabled else None)
-        if ctx.is_main:
-            _trim_metrics(metrics_path, state.global_step)
+        _resume(tr, run, ctx, dev)
     else:
         if ctx.is_main:
-            metrics_path.write_text("")
+            run.metrics.write_text("")
         torch.manual_seed(tc.seed)
     setup = training_setup(len(source), tc.batch_size, tc.epochs, {
         "lr_max": tc.lr_max, "pct_start": tc.pct_start, "div_factor": tc.div_factor,
         "final_div_factor": tc.final_div_factor}, ctx, sync_bn, dev)
     if ctx.is_main:
-        (run / "train_setup.json").write_text(json.dumps(setup, indent=2) + "\n")
+        run.write_setup(setup)
         if progress and ctx.enabled:
             print(describe(setup), flush=True)
 
@@ -249,68 +309,84 @@ def _train(cfg: FlowDetConfig, source: SampleSource, run_dir: str | Path, *, dev
     def save(epoch_file: bool) -> None:
         rng = ctx.gather(_rng_state(dev if ctx.enabled else None))  # every rank's, by rank
         if ctx.is_main:
-            ckpt = {"version": CHECKPOINT_VERSION, "config": cfg.to_dict(), "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                    "progress": vars(state).copy(), "rng": rng[0], "rng_ranks": rng, "world_size": ctx.world_size}
-            _atomic_save(ckpt, last)
-            if epoch_file:
-                _atomic_save(ckpt, run / "checkpoints" / f"epoch_{state.epoch:03d}.pt")
-                files = sorted((run / "checkpoints").glob("epoch_*.pt"))
-                for old in files[:max(0, len(files) - tc.keep_checkpoints)]:
-                    old.unlink()
+            run.save(tr.checkpoint(cfg, rng, ctx.world_size), tr.state.epoch if epoch_file else None,
+                     tc.keep_checkpoints)
         ctx.barrier()                          # the checkpoint exists before any rank goes on
 
-    model.train()
+    tr.model.train()
     t0 = time.time()
-    log_path = metrics_path if ctx.is_main else Path(os.devnull)   # rank 0 logs
+    log_path = run.metrics if ctx.is_main else Path(os.devnull)   # rank 0 logs
     with progress_bar(enabled=progress and ctx.is_main, unit="steps", fields=("losses",)) as bar, \
             log_path.open("a") as log:
-        task = bar.add_task("train", total=total, completed=state.global_step, losses="")
-        while state.epoch < tc.epochs:
-            if max_steps is not None and state.global_step >= max_steps:
-                break
-            dataset.set_epoch(state.epoch)
-            sampler.set_epoch(state.epoch, start=state.step_in_epoch * tc.batch_size)
+        task = bar.add_task("train", total=tr.total_steps, completed=tr.state.global_step, losses="")
+
+        def on_step(logs: dict[str, float], lr: float, grad_norm: float) -> None:
+            log.write(json.dumps({"event": "step", "epoch": tr.state.epoch, "step": tr.state.step_in_epoch,
+                                  "global_step": tr.state.global_step, "lr": lr, "grad_norm": grad_norm,
+                                  "time_s": round(time.time() - t0, 3), **logs}) + "\n")
+            log.flush()
+            bar.update(task, advance=1, losses=" ".join(
+                f"{k}={logs[k]:.3f}" for k in ("total", "heatmap", "box", "offset", "seg_ce") if k in logs))
+
+        while tr.state.epoch < tc.epochs and (max_steps is None or tr.state.global_step < max_steps):
+            dataset.set_epoch(tr.state.epoch)
+            sampler.set_epoch(tr.state.epoch, start=tr.state.step_in_epoch * tc.batch_size)
             loader = DataLoader(dataset, batch_size=tc.batch_size, sampler=sampler, collate_fn=collate,
                                 num_workers=tc.num_workers, pin_memory=dev.type == "cuda",
-                                generator=torch.Generator().manual_seed(tc.seed + state.epoch))
-            sums: dict[str, float] = {}
-            n_batches = 0
-            for batch in loader:
-                batch = batch.to(dev)
-                criterion.progress = state.global_step / total
-                out = net(batch)
-                loss, logs = criterion(model, out, batch)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-                lr = optimizer.param_groups[0]["lr"]          # the rate this step uses
-                optimizer.step()
-                scheduler.step()
-                state.global_step += 1
-                state.step_in_epoch += 1
-                n_batches += 1
-                logs = ctx.mean_logs(logs)             # means over the ranks
-                for k, v in logs.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                rec = {"event": "step", "epoch": state.epoch, "step": state.step_in_epoch,
-                       "global_step": state.global_step, "lr": lr,
-                       "grad_norm": float(grad_norm), "time_s": round(time.time() - t0, 3), **logs}
-                log.write(json.dumps(rec) + "\n")
+                                generator=torch.Generator().manual_seed(tc.seed + tr.state.epoch))
+            means = _train_epoch(tr, loader, criterion, cfg, ctx, dev, max_steps, on_step)
+            finished = tr.state.step_in_epoch >= tr.steps_per_epoch
+            if finished:
+                tr.state.epoch += 1
+                tr.state.step_in_epoch = 0
+                log.write(json.dumps({"event": "epoch", "epoch": tr.state.epoch - 1,
+                                      "global_step": tr.state.global_step, "time_s": round(time.time() - t0, 3),
+                                      **means}) + "\n")
                 log.flush()
-                bar.update(task, advance=1, losses=" ".join(
-                    f"{k}={logs[k]:.3f}" for k in ("total", "heatmap", "box", "offset", "seg_ce") if k in logs))
-                if max_steps is not None and state.global_step >= max_steps:
-                    break
-            if state.step_in_epoch >= spe:
-                state.epoch += 1
-                state.step_in_epoch = 0
-                log.write(json.dumps({"event": "epoch", "epoch": state.epoch - 1,
-                                      "global_step": state.global_step, "time_s": round(time.time() - t0, 3),
-                                      **{k: v / max(n_batches, 1) for k, v in sums.items()}}) + "\n")
-                log.flush()
-                save(epoch_file=True)
-            else:
-                save(epoch_file=False)
-    ctx.broadcast_buffers(model)               # every rank ends with rank 0's BatchNorm statistics
-    return state
+            save(epoch_file=finished)
+    ctx.broadcast_buffers(tr.model)            # every rank ends with rank 0's BatchNorm statistics
+    return tr.state
+
+
+def _resume(tr: _Training, run: RunFolder, ctx: DistContext, dev: torch.device) -> None:
+    """Continue from ``RUN/last.pt``: states, position, this rank's RNG; metrics after it dropped."""
+    ckpt = load_checkpoint(run.last)
+    if int(ckpt.get("world_size", 1)) != ctx.world_size:
+        raise FlowGTError(f"{run.last} was written by a run of {ckpt.get('world_size', 1)} process(es), this one "
+                          f"has {ctx.world_size}: resume with the same torchrun --nproc-per-node (the epoch "
+                          "position counts per-process batches)")
+    tr.restore(ckpt)
+    ranks = ckpt.get("rng_ranks")
+    _set_rng_state(ranks[ctx.rank] if ranks else ckpt["rng"], dev if ctx.enabled else None)
+    if ctx.is_main:
+        _trim_metrics(run.metrics, tr.state.global_step)
+
+
+def _train_epoch(tr: _Training, loader: DataLoader[Any], criterion: FlowDetLoss, cfg: FlowDetConfig, ctx: DistContext,
+                 dev: torch.device, max_steps: int | None,
+                 on_step: Callable[[dict[str, float], float, float], None]) -> dict[str, float]:
+    """The optimizer steps of one epoch (from where ``tr.state`` stands), until the loader or ``max_steps``
+    ends; ``on_step(logs, lr, grad_norm)`` after each. Returns the mean of every logged loss over them."""
+    sums: dict[str, float] = {}
+    n_batches = 0
+    for batch in loader:
+        batch = batch.to(dev)
+        criterion.progress = tr.state.global_step / tr.total_steps
+        out = tr.net(batch)
+        loss, logs = criterion(tr.model, out, batch)
+        tr.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(tr.model.parameters(), cfg.train.grad_clip)
+        lr = tr.optimizer.param_groups[0]["lr"]          # the rate this step uses
+        tr.optimizer.step()
+        tr.scheduler.step()
+        tr.state.global_step += 1
+        tr.state.step_in_epoch += 1
+        n_batches += 1
+        logs = ctx.mean_logs(logs)             # means over the ranks
+        for k, v in logs.items():
+            sums[k] = sums.get(k, 0.0) + v
+        on_step(logs, lr, float(grad_norm))
+        if max_steps is not None and tr.state.global_step >= max_steps:
+            break
+    return {k: v / max(n_batches, 1) for k, v in sums.items()}

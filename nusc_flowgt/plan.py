@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Final, Sequence
 
 import numpy as np
 
-from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayInt
+from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayI64, NDArrayInt
 from nusc_flowgt.constants import LIDAR_CHANNEL, detection_class
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import inv_transform, matmul, transform_from_pose
@@ -270,57 +270,107 @@ def make_scene_plan(nusc: "NuScenes", scene: Record, split: str, nsweeps: int) -
         nsweeps: window length ``K`` (sweeps per keyframe sample).
     """
     chain = _lidar_chain(nusc, scene["first_sample_token"])
-    sd_index = {sd["token"]: i for i, sd in enumerate(chain)}
     times = np.array([sd["timestamp"] for sd in chain], dtype=np.int64)
     if np.any(np.diff(times) <= 0):
         raise FlowGTError(f"scene {scene['name']}: LIDAR_TOP sample_data timestamps are not strictly "
                           "increasing along the prev/next chain; the sample_data table is inconsistent")
+    samples_rec = []                           # keyframe samples in time order
+    tok = scene["first_sample_token"]
+    while tok:
+        rec = nusc.get("sample", tok)
+        samples_rec.append(rec)
+        tok = rec["next"]
+    anns = _SceneAnnotations.collect(nusc, samples_rec)
+    samples = _sample_plans(nusc, scene, samples_rec, anns, chain, times, nsweeps)
+    log = nusc.get("log", scene["log_token"])
+    return ScenePlan(
+        scene_token=scene["token"], scene_name=scene["name"], split=split, location=log.get("location", ""),
+        nsweeps=nsweeps,
+        sweep_tokens=[sd["token"] for sd in chain],
+        sweep_filenames=[sd["filename"] for sd in chain],
+        sweep_times=times,
+        sweep_is_key_frame=np.array([bool(sd["is_key_frame"]) for sd in chain], dtype=bool),
+        global_T_lidar=_global_T_lidar(nusc, chain),
+        instance_tokens=list(anns.index), instance_class=anns.classes,
+        instance_category=anns.categories, tracks=anns.tracks(), samples=samples,
+    )
+
+
+def _global_T_lidar(nusc: "NuScenes", chain: Sequence[Record]) -> NDArrayF64:
+    """``(S, 4, 4)`` float64 LiDAR -> global transform of every sweep of a chain (ego pose x calibration)."""
     ego = [nusc.get("ego_pose", sd["ego_pose_token"]) for sd in chain]
     cal = [nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]) for sd in chain]
     global_T_ego = transform_from_pose(np.array([e["translation"] for e in ego], dtype=np.float64),
                                        np.array([e["rotation"] for e in ego], dtype=np.float64))
     ego_T_lidar = transform_from_pose(np.array([c["translation"] for c in cal], dtype=np.float64),
                                       np.array([c["rotation"] for c in cal], dtype=np.float64))
-    log = nusc.get("log", scene["log_token"])
+    return matmul(global_T_ego, ego_T_lidar)
 
-    # Keyframe samples in time order.
-    samples_rec = []
-    tok = scene["first_sample_token"]
-    while tok:
-        rec = nusc.get("sample", tok)
-        samples_rec.append(rec)
-        tok = rec["next"]
+
+@dataclass
+class _SceneAnnotations:
+    """A scene's annotations grouped by instance (numbered in first-seen order) and by sample.
+
+    Every category is kept: objects without a detection class get ``ignore``
+    (:func:`nusc_flowgt.constants.detection_class`).
+    """
+
+    index: dict[str, int]                      # instance token -> instance number
+    classes: list[str]                         # per instance: detection class or ``ignore``
+    categories: list[str]                      # per instance: full nuScenes category
+    by_instance: list[list[Record]]            # per instance: its annotation records
+    by_sample: list[list[tuple[Record, int]]]  # per keyframe sample: (annotation, instance number)
+    sample_time_us: dict[str, int]             # sample token -> timestamp
+
+    @classmethod
+    def collect(cls, nusc: "NuScenes", samples_rec: Sequence[Record]) -> "_SceneAnnotations":
+        """Read the annotations of ``samples_rec`` (keyframe samples in time order)."""
+        out = cls({}, [], [], [], [], {s["token"]: int(s["timestamp"]) for s in samples_rec})
+        for rec in samples_rec:
+            anns: list[tuple[Record, int]] = []
+            for ann_tok in rec["anns"]:
+                ann = nusc.get("sample_annotation", ann_tok)
+                idx = out.index.get(ann["instance_token"])
+                if idx is None:
+                    inst = nusc.get("instance", ann["instance_token"])
+                    category = nusc.get("category", inst["category_token"])["name"]
+                    idx = len(out.classes)
+                    out.index[ann["instance_token"]] = idx
+                    out.classes.append(detection_class(category))
+                    out.categories.append(category)
+                    out.by_instance.append([])
+                out.by_instance[idx].append(ann)
+                anns.append((ann, idx))
+            out.by_sample.append(anns)
+        return out
+
+    def tracks(self) -> list[Track]:
+        """Every instance's keyframe track, in time order."""
+        tracks = []
+        for track_anns in self.by_instance:
+            by_time = sorted(track_anns, key=lambda a: self.sample_time_us[a["sample_token"]])
+            tracks.append(Track(
+                times_us=np.array([self.sample_time_us[a["sample_token"]] for a in by_time], dtype=np.int64),
+                centers=np.array([a["translation"] for a in by_time], dtype=np.float64),
+                quats=np.array([a["rotation"] for a in by_time], dtype=np.float64),
+                sizes=np.array([a["size"] for a in by_time], dtype=np.float64),
+            ))
+        return tracks
+
+
+def _sample_plans(nusc: "NuScenes", scene: Record, samples_rec: Sequence[Record], anns: _SceneAnnotations,
+                  chain: Sequence[Record], times: NDArrayI64, nsweeps: int) -> list[SamplePlan]:
+    """One :class:`SamplePlan` per keyframe sample: its window in the chain, annotations, vanished instances.
+
+    Args:
+        chain: the scene's LiDAR sample_data records; times: ``(S,)`` int64 their timestamps (us).
+    """
+    sd_index = {sd["token"]: i for i, sd in enumerate(chain)}
     sample_times = np.array([s["timestamp"] for s in samples_rec], dtype=np.int64)
-
-    # Annotations per sample (every category: objects without a detection class get ``ignore``),
-    # and instance tracks.
-    inst_index: dict[str, int] = {}
-    inst_class: list[str] = []
-    inst_category: list[str] = []
-    inst_anns: list[list[Record]] = []
-    per_sample_anns: list[list[tuple[Record, int]]] = []
-    for rec in samples_rec:
-        anns: list[tuple[Record, int]] = []
-        for ann_tok in rec["anns"]:
-            ann = nusc.get("sample_annotation", ann_tok)
-            idx = inst_index.get(ann["instance_token"])
-            if idx is None:
-                inst = nusc.get("instance", ann["instance_token"])
-                category = nusc.get("category", inst["category_token"])["name"]
-                idx = len(inst_class)
-                inst_index[ann["instance_token"]] = idx
-                inst_class.append(detection_class(category))
-                inst_category.append(category)
-                inst_anns.append([])
-            inst_anns[idx].append(ann)
-            anns.append((ann, idx))
-        per_sample_anns.append(anns)
-
-    sample_time_of = {s["token"]: int(s["timestamp"]) for s in samples_rec}
-    ann_by_token = {a["token"]: a for anns in inst_anns for a in anns}
+    ann_by_token = {a["token"]: a for track in anns.by_instance for a in track}
 
     def velocity(a: Record) -> Any:
-        v = annotation_velocity(a, ann_by_token, sample_time_of)
+        v = annotation_velocity(a, ann_by_token, anns.sample_time_us)
         return nusc.box_velocity(a["token"]) if v is None else v
 
     @functools.cache
@@ -331,18 +381,8 @@ def make_scene_plan(nusc: "NuScenes", scene: Record, split: str, nsweeps: int) -
     def visibility_level(token: str) -> str:
         return str(nusc.get("visibility", token)["level"])
 
-    tracks = []
-    for track_anns in inst_anns:
-        by_time = sorted(track_anns, key=lambda a: sample_time_of[a["sample_token"]])
-        tracks.append(Track(
-            times_us=np.array([sample_time_of[a["sample_token"]] for a in by_time], dtype=np.int64),
-            centers=np.array([a["translation"] for a in by_time], dtype=np.float64),
-            quats=np.array([a["rotation"] for a in by_time], dtype=np.float64),
-            sizes=np.array([a["size"] for a in by_time], dtype=np.float64),
-        ))
-
-    annotated_sets = [{idx for _, idx in anns} for anns in per_sample_anns]
-    inst_tokens_list = list(inst_index)
+    annotated_sets = [{idx for _, idx in sample_anns} for sample_anns in anns.by_sample]
+    inst_tokens_list = list(anns.index)
     samples: list[SamplePlan] = []
     for si, rec in enumerate(samples_rec):
         kf_token = rec["data"].get(LIDAR_CHANNEL)
@@ -351,36 +391,23 @@ def make_scene_plan(nusc: "NuScenes", scene: Record, split: str, nsweeps: int) -
                               "in the scene's sample_data chain; the sample_data table is inconsistent")
         ci = sd_index[kf_token]
         window = sweep_window(ci, nsweeps)
-        anns = per_sample_anns[si]
+        here = anns.by_sample[si]
         vanished = vanished_instances(sample_times, si, int(times[window[-1]]), annotated_sets)
         vanished.sort(key=lambda i: inst_tokens_list[i])
-        attrs, vis = [], []
-        for ann, _ in anns:
-            attrs.append(attribute_name(ann["attribute_tokens"][0]) if ann["attribute_tokens"] else "")
-            vis.append(visibility_level(ann["visibility_token"]) if ann.get("visibility_token") else "")
         samples.append(SamplePlan(
             token=rec["token"], timestamp=int(rec["timestamp"]), index_in_scene=si, chain_index=ci,
             window=window, prev_token=rec["prev"], next_token=rec["next"],
-            ann_tokens=[a["token"] for a, _ in anns],
-            ann_instance=np.array([i for _, i in anns], dtype=np.int64),
-            attribute=attrs, visibility=vis,
-            num_lidar_pts=np.array([a["num_lidar_pts"] for a, _ in anns], dtype=np.int64),
-            num_radar_pts=np.array([a.get("num_radar_pts", 0) for a, _ in anns], dtype=np.int64),
-            velocity_global=np.array([velocity(a) for a, _ in anns], dtype=np.float64).reshape(-1, 3),
+            ann_tokens=[a["token"] for a, _ in here],
+            ann_instance=np.array([i for _, i in here], dtype=np.int64),
+            attribute=[attribute_name(a["attribute_tokens"][0]) if a["attribute_tokens"] else "" for a, _ in here],
+            visibility=[visibility_level(a["visibility_token"]) if a.get("visibility_token") else ""
+                        for a, _ in here],
+            num_lidar_pts=np.array([a["num_lidar_pts"] for a, _ in here], dtype=np.int64),
+            num_radar_pts=np.array([a.get("num_radar_pts", 0) for a, _ in here], dtype=np.int64),
+            velocity_global=np.array([velocity(a) for a, _ in here], dtype=np.float64).reshape(-1, 3),
             vanished=np.array(vanished, dtype=np.int64),
         ))
-
-    return ScenePlan(
-        scene_token=scene["token"], scene_name=scene["name"], split=split, location=log.get("location", ""),
-        nsweeps=nsweeps,
-        sweep_tokens=[sd["token"] for sd in chain],
-        sweep_filenames=[sd["filename"] for sd in chain],
-        sweep_times=times,
-        sweep_is_key_frame=np.array([bool(sd["is_key_frame"]) for sd in chain], dtype=bool),
-        global_T_lidar=matmul(global_T_ego, ego_T_lidar),
-        instance_tokens=list(inst_index), instance_class=inst_class,
-        instance_category=inst_category, tracks=tracks, samples=samples,
-    )
+    return samples
 
 
 def make_plans(nusc: "NuScenes", nsweeps: int, splits: Sequence[str] | None = None) -> list[ScenePlan]:

@@ -29,7 +29,7 @@ import numpy as np
 from nusc_flowgt._types import NDArrayBool, NDArrayF64, NDArrayFloat
 from nusc_flowgt.constants import Segment
 from nusc_flowgt.geometry import box_corners_bev
-from nusc_flowgt.gt.labels import center_displacement
+from nusc_flowgt.gt import center_displacement
 from nusc_flowgt.sample import Sample
 
 #: Inches of a main BEV panel (square) and of a zoom panel.
@@ -88,7 +88,7 @@ def figure_size(n_variants: int, n_zoom: int, with_features: bool, dpi: int = DP
 def instance_displacement(sample: Sample) -> NDArrayF64:
     """``(M,)`` metres each instance's box center moves from the oldest sweep with a box to the keyframe.
 
-    The dynamic flag's measure (:func:`nusc_flowgt.gt.labels.center_displacement`, docs/design.md
+    The dynamic flag's measure (:func:`nusc_flowgt.gt.motion.center_displacement`, docs/design.md
     section 3) on ``boxes_sweep``, NaN where the instance has no keyframe box or no earlier box.
     """
     c = sample.boxes_sweep[..., :3]
@@ -192,6 +192,40 @@ def _scatter(ax: Any, xyz: NDArrayF64, lag: NDArrayF64, fg: NDArrayBool, window:
                       linewidths=0, zorder=2, rasterized=True)
 
 
+@dataclass
+class _Canvas:
+    """A figure and its size in inches; ``cell`` places a square axes in a cell of the layout."""
+
+    fig: Any
+    w_in: float
+    h_in: float
+
+    def cell(self, x: float, top: float, w: float, h: float, title_in: float) -> Any:
+        """A square axes centred in the cell (inches from the left / top), below a title band."""
+        side = min(w - 2 * PAD_IN, h - title_in - PAD_IN)
+        x0 = x + (w - side) / 2
+        y0 = self.h_in - top - title_in - side
+        return self.fig.add_axes((x0 / self.w_in, y0 / self.h_in, side / self.w_in, side / self.h_in))
+
+
+@dataclass
+class _Colouring:
+    """What every panel colours by: per point ``(N,)`` time lag (s) and object membership, the colour
+    scale's top, and per instance ``(M,)`` annotated / dynamic flags."""
+
+    lag: NDArrayF64
+    fg: NDArrayBool
+    vmax: float
+    ann: NDArrayBool
+    dyn: NDArrayBool
+
+    @classmethod
+    def of(cls, sample: Sample) -> "_Colouring":
+        lag = sample.points[:, 4].astype(np.float64)
+        return cls(lag, sample.instance >= 0, max(float(lag.max()) if lag.size else 0.0, 0.05),
+                   sample.instance_annotated, sample.instance_dynamic)
+
+
 def render_sample(sample: Sample, png: Path | str, *, predicted_flow: NDArrayFloat | None = None,
                   feature_images: Mapping[str, NDArrayFloat] | None = None,
                   feature_extent: Sequence[float] | None = None, view_range: float = VIEW_RANGE_M,
@@ -215,32 +249,31 @@ def render_sample(sample: Sample, png: Path | str, *, predicted_flow: NDArrayFlo
     from matplotlib.figure import Figure   # a bare Figure renders with Agg; no pyplot state
 
     variants = sample_variants(sample, predicted_flow)
-    nv = len(variants)
     zoom = pick_zoom_instances(sample, n_zoom, view_range=view_range)
     feats = dict(feature_images or {})
     if feats and feature_extent is None:
         raise ValueError("feature_extent is needed with feature_images")
-    w_px, h_px = figure_size(nv, len(zoom), bool(feats), dpi)
-    fig_w, fig_h = w_px / dpi, h_px / dpi
-    fig = Figure(figsize=(fig_w, fig_h), dpi=dpi)
-    fig.patch.set_facecolor("white")
+    w_px, h_px = figure_size(len(variants), len(zoom), bool(feats), dpi)
+    canvas = _Canvas(Figure(figsize=(w_px / dpi, h_px / dpi), dpi=dpi), w_px / dpi, h_px / dpi)
+    canvas.fig.patch.set_facecolor("white")
+    col = _Colouring.of(sample)
+    _draw_header(canvas, sample, title)
+    _draw_main_panels(canvas, sample, variants, zoom, col, view_range, feature_extent)
+    spreads = _draw_zooms(canvas, sample, variants, zoom, col)
+    if feats:
+        top = TITLE_IN + MAIN_PANEL_IN + math.ceil(len(zoom) / 2) * ZOOM_PANEL_IN
+        _draw_features(canvas, sample, feats, [float(e) for e in feature_extent], top, col)  # type: ignore[union-attr]
+    out = Path(png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    canvas.fig.savefig(out, dpi=dpi, facecolor="white")
+    return RenderResult(path=out, width_px=w_px, height_px=h_px, zoom_instances=zoom, spreads=spreads)
 
-    def cell(x: float, top: float, w: float, h: float, title_in: float) -> Any:
-        """A square axes centred in the cell (inches from the left / top), below a title band."""
-        side = min(w - 2 * PAD_IN, h - title_in - PAD_IN)
-        x0 = x + (w - side) / 2
-        y0 = fig_h - top - title_in - side
-        return fig.add_axes((x0 / fig_w, y0 / fig_h, side / fig_w, side / fig_h))
 
-    lag = sample.points[:, 4].astype(np.float64)
-    vmax = max(float(lag.max()) if lag.size else 0.0, 0.05)
-    fg = sample.instance >= 0
-    ann = sample.instance_annotated
-    dyn = sample.instance_dynamic
+def _draw_header(canvas: _Canvas, sample: Sample, title: str | None) -> None:
+    """The title band: the sample's counts (or ``title``) and how to read the figure."""
+    ann, dyn = sample.instance_annotated, sample.instance_dynamic
     n_dyn_pts = int(np.sum(sample.segment == Segment.DYNAMIC_FG))
-    disp = instance_displacement(sample)
-
-    head = fig.add_axes((0.0, 1.0 - TITLE_IN / fig_h, 1.0, TITLE_IN / fig_h))
+    head = canvas.fig.add_axes((0.0, 1.0 - TITLE_IN / canvas.h_in, 1.0, TITLE_IN / canvas.h_in))
     head.axis("off")
     head.text(0.008, 0.72, title or (f"{sample.scene}, sample {sample.token[:12]}: {sample.num_sweeps} sweeps, "
                                      f"{len(sample.points):,} points, {int(ann.sum())} objects "
@@ -252,14 +285,19 @@ def render_sample(sample: Sample, png: Path | str, *, predicted_flow: NDArrayFlo
                            "(at most its length l once the shadow is gone).",
               fontsize=8, va="center", transform=head.transAxes, color="0.2", linespacing=1.3)
 
+
+def _draw_main_panels(canvas: _Canvas, sample: Sample, variants: Sequence[Variant], zoom: Sequence[int],
+                      col: _Colouring, view_range: float, feature_extent: Sequence[float] | None) -> None:
+    """One panel per variant over ``+-view_range`` m, the zoomed objects numbered; the time-lag colour bar."""
+    fig, fig_w, fig_h = canvas.fig, canvas.w_in, canvas.h_in
     window = (-view_range, view_range, -view_range, view_range)
     sc = None
     for v, var in enumerate(variants):
-        ax = cell(v * MAIN_PANEL_IN, TITLE_IN, MAIN_PANEL_IN, MAIN_PANEL_IN, 0.3)
-        sc = _scatter(ax, var.xyz, lag, fg, window, vmax, (0.08, 0.8), TIME_LAG_CMAP)
-        _draw_boxes(ax, sample.boxes[ann], dyn[ann], 0.8)
+        ax = canvas.cell(v * MAIN_PANEL_IN, TITLE_IN, MAIN_PANEL_IN, MAIN_PANEL_IN, 0.3)
+        sc = _scatter(ax, var.xyz, col.lag, col.fg, window, col.vmax, (0.08, 0.8), TIME_LAG_CMAP)
+        _draw_boxes(ax, sample.boxes[col.ann], col.dyn[col.ann], 0.8)
         ax.plot([0], [0], marker="^", color="k", markersize=7, zorder=5)
-        if feature_extent is not None and v == nv - 1:   # the model's BEV range
+        if feature_extent is not None and v == len(variants) - 1:   # the model's BEV range
             e = [float(x) for x in feature_extent]
             ax.plot([e[0], e[1], e[1], e[0], e[0]], [e[2], e[2], e[3], e[3], e[2]], ls=":", lw=1.0, color="0.3")
             ax.text(e[0] + 0.5, e[3] - 0.5, "model range", fontsize=7, va="top", color="0.3")
@@ -279,6 +317,12 @@ def render_sample(sample: Sample, png: Path | str, *, predicted_flow: NDArrayFlo
         if cb.solids is not None:   # set by colorbar() for a scatter mappable
             cb.solids.set_alpha(1.0)
 
+
+def _draw_zooms(canvas: _Canvas, sample: Sample, variants: Sequence[Variant], zoom: Sequence[int],
+                col: _Colouring) -> list[list[float]]:
+    """Two zoomed objects per row, each in every variant; returns the spreads, ``[zoom][variant]`` m."""
+    nv = len(variants)
+    disp = instance_displacement(sample)
     spreads: list[list[float]] = []
     top0 = TITLE_IN + MAIN_PANEL_IN
     for i, j in enumerate(zoom):
@@ -291,9 +335,9 @@ def render_sample(sample: Sample, png: Path | str, *, predicted_flow: NDArrayFlo
         sp = []
         for v, var in enumerate(variants):
             x = ((i % 2) * nv + v) * ZOOM_PANEL_IN
-            ax = cell(x, top0 + (i // 2) * ZOOM_PANEL_IN, ZOOM_PANEL_IN, ZOOM_PANEL_IN, 0.42)
-            _scatter(ax, var.xyz, lag, fg, win, vmax, (0.5, 4.0), TIME_LAG_CMAP)
-            _draw_boxes(ax, sample.boxes[ann], dyn[ann], 1.3)
+            ax = canvas.cell(x, top0 + (i // 2) * ZOOM_PANEL_IN, ZOOM_PANEL_IN, ZOOM_PANEL_IN, 0.42)
+            _scatter(ax, var.xyz, col.lag, col.fg, win, col.vmax, (0.5, 4.0), TIME_LAG_CMAP)
+            _draw_boxes(ax, sample.boxes[col.ann], col.dyn[col.ann], 1.3)
             if oldest is not None:
                 _draw_boxes(ax, oldest[None], np.array([True]), 1.0, style="--", alpha=0.6)
             spread = heading_spread(var.xyz[mine], float(b[6]))
@@ -306,28 +350,25 @@ def render_sample(sample: Sample, png: Path | str, *, predicted_flow: NDArrayFlo
             ax.set_title(f"#{i + 1} {sample.instance_class[j]}, moved {disp[j]:.1f} m\n{name}: spread "
                          f"{spread:.1f} m (l = {b[4]:.1f} m)", fontsize=7.5, pad=2, linespacing=1.1)
         spreads.append(sp)
+    return spreads
 
-    if feats:
-        top = top0 + math.ceil(len(zoom) / 2) * ZOOM_PANEL_IN
-        width = fig_w / len(feats)
-        ext = [float(e) for e in feature_extent]  # type: ignore[union-attr]
-        for f, (name, img) in enumerate(feats.items()):
-            ax = cell(f * width, top, width, FEATURE_ROW_IN, 0.3)
-            im = np.asarray(img, dtype=np.float64)
-            hi = float(np.percentile(im, 99.5)) if im.size else 1.0
-            ax.imshow(im, origin="lower", extent=ext, cmap="magma", vmin=0.0, vmax=hi if hi > 0 else 1.0,
-                      interpolation="nearest")
-            _draw_boxes(ax, sample.boxes[ann], dyn[ann], 0.6)
-            ax.set_xlim(ext[0], ext[1])
-            ax.set_ylim(ext[2], ext[3])
-            ax.set_title(f"{name} (L2 norm over channels)", fontsize=10, pad=3)
-            ax.set_xticks([])
-            ax.set_yticks([])
 
-    out = Path(png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi, facecolor="white")
-    return RenderResult(path=out, width_px=w_px, height_px=h_px, zoom_instances=zoom, spreads=spreads)
+def _draw_features(canvas: _Canvas, sample: Sample, feats: Mapping[str, NDArrayFloat], ext: list[float],
+                   top: float, col: _Colouring) -> None:
+    """One row of BEV feature images (extent ``ext`` = x_min, x_max, y_min, y_max in W) with the boxes."""
+    width = canvas.w_in / len(feats)
+    for f, (name, img) in enumerate(feats.items()):
+        ax = canvas.cell(f * width, top, width, FEATURE_ROW_IN, 0.3)
+        im = np.asarray(img, dtype=np.float64)
+        hi = float(np.percentile(im, 99.5)) if im.size else 1.0
+        ax.imshow(im, origin="lower", extent=ext, cmap="magma", vmin=0.0, vmax=hi if hi > 0 else 1.0,
+                  interpolation="nearest")
+        _draw_boxes(ax, sample.boxes[col.ann], col.dyn[col.ann], 0.6)
+        ax.set_xlim(ext[0], ext[1])
+        ax.set_ylim(ext[2], ext[3])
+        ax.set_title(f"{name} (L2 norm over channels)", fontsize=10, pad=3)
+        ax.set_xticks([])
+        ax.set_yticks([])
 
 
 def _oldest_box(sample: Sample, j: int) -> NDArrayF64 | None:
