@@ -171,7 +171,7 @@ def cast(model: LidarModel, global_T_lidar: NDArrayFloat, boxes: NDArrayFloat,
     g = np.asarray(global_T_lidar, dtype=np.float64)
     rot, origin = g[:3, :3], g[:3, 3]
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    n_rays, nb = model.n_rays, model.n_beams
+    n_rays = model.n_rays
     # ray directions in the global frame, one contiguous array per axis (fast 1-D gathers)
     sx, sy, sz = model._soa
     dx = rot[0, 0] * sx + rot[0, 1] * sy + rot[0, 2] * sz
@@ -181,67 +181,117 @@ def cast(model: LidarModel, global_T_lidar: NDArrayFloat, boxes: NDArrayFloat,
     hit = np.full(n_rays, HIT_NONE, dtype=np.int32)
     cos_inc = np.zeros(n_rays)
     if ground_plane is not None:
-        gp = np.asarray(ground_plane, dtype=np.float64)
-        nd = gp[0] * dx + gp[1] * dy + gp[2] * dz
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tg = (gp[3] - gp[:3] @ origin) / nd
-        ok = (nd < -1e-9) & (tg > 0) & (tg <= model.max_range)
-        best[ok] = tg[ok]
-        hit[ok] = HIT_GROUND
-        cos_inc[ok] = -nd[ok]
+        _hit_ground(model, np.asarray(ground_plane, dtype=np.float64), origin, (dx, dy, dz), best, hit, cos_inc)
     n_boxes = len(boxes)
-    n_cross = np.zeros(n_boxes, dtype=np.int64)
-    n_near = np.zeros(n_boxes, dtype=np.int64)
+    n_cross: NDArrayInt = np.zeros(n_boxes, dtype=np.int64)
+    n_near: NDArrayInt = np.zeros(n_boxes, dtype=np.int64)
     if n_boxes:
-        c0, ncol, b0, b1 = _box_ray_ranges(model, rot.T, origin, boxes)
-        nbeam = np.maximum(b1 - b0 + 1, 0)
-        count = ncol * nbeam
-        total = int(count.sum())
-        if total:
-            # (ray, box) pairs: for box b, columns c0..c0+ncol-1 (wrapping) x beams b0..b1
-            box_id = np.repeat(np.arange(n_boxes), count)
-            start = np.cumsum(count) - count
-            k = np.arange(total) - start[box_id]
-            nbr = nbeam[box_id]
-            kc = k // nbr
-            col = c0[box_id] + kc
-            col[col >= model.n_azimuth] -= model.n_azimuth
-            ray = col * nb + b0[box_id] + (k - kc * nbr)
-            # slab test in each box's frame (yaw-only rotation), per axis on 1-D arrays
-            cyaw, syaw = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-            rx, ry, rz = origin[0] - boxes[:, 0], origin[1] - boxes[:, 1], origin[2] - boxes[:, 2]
-            ox_b, oy_b = cyaw * rx + syaw * ry, -syaw * rx + cyaw * ry
-            cb, sb = cyaw[box_id], syaw[box_id]
-            gx, gy, gz = dx[ray], dy[ray], dz[ray]
-            lx = cb * gx + sb * gy
-            ly = cb * gy - sb * gx
-            with np.errstate(divide="ignore", invalid="ignore"):
-                tmins, tmaxs = [], []
-                for ld, o_b, half in ((lx, ox_b, boxes[:, 4] / 2), (ly, oy_b, boxes[:, 3] / 2),
-                                      (gz, rz, boxes[:, 5] / 2)):
-                    inv = 1.0 / ld
-                    ob, hb = o_b[box_id], half[box_id]
-                    t1 = (-hb - ob) * inv
-                    t2 = (hb - ob) * inv
-                    tmins.append(np.minimum(t1, t2))
-                    tmaxs.append(np.maximum(t1, t2))
-            tnear = np.maximum(np.maximum(tmins[0], tmins[1]), tmins[2])
-            tfar = np.minimum(np.minimum(tmaxs[0], tmaxs[1]), tmaxs[2])
-            ok = (tnear <= tfar) & (tnear > 0) & (tnear <= model.max_range)
-            sel = np.nonzero(ok)[0]
-            box_ok, ray_ok, t_ok = box_id[sel], ray[sel], tnear[sel]
-            n_cross = np.bincount(box_ok, minlength=n_boxes).astype(np.int64)
-            np.minimum.at(best, ray_ok, t_ok)
-            win = t_ok == best[ray_ok]
-            w = sel[win]
-            hit[ray[w]] = box_id[w]
-            # the entry face is the axis whose slab is entered last
-            tw = tnear[w]
-            cos_inc[ray[w]] = np.where(tmins[0][w] == tw, np.abs(lx[w]),
-                                       np.where(tmins[1][w] == tw, np.abs(ly[w]), np.abs(gz[w])))
-            n_near = np.bincount(hit[hit >= 0], minlength=n_boxes).astype(np.int64)
+        box_id, ray = _ray_box_pairs(model, *_box_ray_ranges(model, rot.T, origin, boxes))
+        if len(box_id):
+            n_cross, n_near = _hit_boxes(model, origin, boxes, (dx, dy, dz), box_id, ray, best, hit, cos_inc)
     best[~np.isfinite(best) | (best > model.max_range)] = np.inf
     return RayHits(range=best, hit=hit, cos_incidence=cos_inc, n_crossing=n_cross, n_nearest=n_near)
+
+
+def _hit_ground(model: LidarModel, plane: NDArrayF64, origin: NDArrayF64,
+                dirs: tuple[NDArrayF64, NDArrayF64, NDArrayF64], best: NDArrayF64, hit: NDArrayInt,
+                cos_inc: NDArrayF64) -> None:
+    """Intersect every ray with the ground plane, writing the hits into ``best, hit, cos_inc``.
+
+    Args:
+        model: the sensor.
+        plane: ``(4,)`` ``(nx, ny, nz, c)`` ground plane in the global frame (unit normal up).
+        origin: ``(3,)`` sensor position (global).
+        dirs: ``dx, dy, dz``, each ``(R,)``: global ray directions.
+        best, hit, cos_inc: ``(R,)`` range, hit code and incidence cosine of each ray (updated in place).
+    """
+    dx, dy, dz = dirs
+    nd = plane[0] * dx + plane[1] * dy + plane[2] * dz
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tg = (plane[3] - plane[:3] @ origin) / nd
+    ok = (nd < -1e-9) & (tg > 0) & (tg <= model.max_range)
+    best[ok] = tg[ok]
+    hit[ok] = HIT_GROUND
+    cos_inc[ok] = -nd[ok]
+
+
+def _ray_box_pairs(model: LidarModel, c0: NDArrayInt, ncol: NDArrayInt, b0: NDArrayInt,
+                   b1: NDArrayInt) -> tuple[NDArrayInt, NDArrayInt]:
+    """The (ray, box) pairs to test: for box b, columns ``c0..c0+ncol-1`` (wrapping) x beams ``b0..b1``.
+
+    Args:
+        model: the sensor.
+        c0, ncol, b0, b1: ``(B,)`` each, from :func:`_box_ray_ranges`.
+
+    Returns:
+        ``box_id, ray``: ``(P,)`` int64 each, box index and ray index of every pair.
+    """
+    nbeam = np.maximum(b1 - b0 + 1, 0)
+    count = ncol * nbeam
+    total = int(count.sum())
+    box_id = np.repeat(np.arange(len(c0)), count)
+    start = np.cumsum(count) - count
+    k = np.arange(total) - start[box_id]
+    nbr = nbeam[box_id]
+    kc = k // nbr
+    col = c0[box_id] + kc
+    col[col >= model.n_azimuth] -= model.n_azimuth
+    ray = col * model.n_beams + b0[box_id] + (k - kc * nbr)
+    return box_id, ray
+
+
+def _hit_boxes(model: LidarModel, origin: NDArrayF64, boxes: NDArrayF64,
+               dirs: tuple[NDArrayF64, NDArrayF64, NDArrayF64], box_id: NDArrayInt, ray: NDArrayInt,
+               best: NDArrayF64, hit: NDArrayInt, cos_inc: NDArrayF64) -> tuple[NDArrayInt, NDArrayInt]:
+    """Slab-test the (ray, box) pairs; the nearest hits (nearer than ``best``) update ``best, hit, cos_inc``.
+
+    Args:
+        model: the sensor.
+        origin: ``(3,)`` sensor position (global).
+        boxes: ``(B, 7)`` global boxes ``(x, y, z, w, l, h, yaw)``.
+        dirs: ``dx, dy, dz``, each ``(R,)``: global ray directions.
+        box_id, ray: ``(P,)`` the pairs, from :func:`_ray_box_pairs` (``P > 0``).
+        best, hit, cos_inc: ``(R,)`` range, hit code and incidence cosine of each ray (updated in place).
+
+    Returns:
+        ``n_crossing, n_nearest``: ``(B,)`` int64 each, as in :class:`RayHits`.
+    """
+    n_boxes = len(boxes)
+    dx, dy, dz = dirs
+    # slab test in each box's frame (yaw-only rotation), per axis on 1-D arrays
+    cyaw, syaw = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    rx, ry, rz = origin[0] - boxes[:, 0], origin[1] - boxes[:, 1], origin[2] - boxes[:, 2]
+    ox_b, oy_b = cyaw * rx + syaw * ry, -syaw * rx + cyaw * ry
+    cb, sb = cyaw[box_id], syaw[box_id]
+    gx, gy, gz = dx[ray], dy[ray], dz[ray]
+    lx = cb * gx + sb * gy
+    ly = cb * gy - sb * gx
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tmins, tmaxs = [], []
+        for ld, o_b, half in ((lx, ox_b, boxes[:, 4] / 2), (ly, oy_b, boxes[:, 3] / 2),
+                              (gz, rz, boxes[:, 5] / 2)):
+            inv = 1.0 / ld
+            ob, hb = o_b[box_id], half[box_id]
+            t1 = (-hb - ob) * inv
+            t2 = (hb - ob) * inv
+            tmins.append(np.minimum(t1, t2))
+            tmaxs.append(np.maximum(t1, t2))
+    tnear = np.maximum(np.maximum(tmins[0], tmins[1]), tmins[2])
+    tfar = np.minimum(np.minimum(tmaxs[0], tmaxs[1]), tmaxs[2])
+    ok = (tnear <= tfar) & (tnear > 0) & (tnear <= model.max_range)
+    sel = np.nonzero(ok)[0]
+    box_ok, ray_ok, t_ok = box_id[sel], ray[sel], tnear[sel]
+    n_cross = np.bincount(box_ok, minlength=n_boxes).astype(np.int64)
+    np.minimum.at(best, ray_ok, t_ok)
+    win = t_ok == best[ray_ok]
+    w = sel[win]
+    hit[ray[w]] = box_id[w]
+    # the entry face is the axis whose slab is entered last
+    tw = tnear[w]
+    cos_inc[ray[w]] = np.where(tmins[0][w] == tw, np.abs(lx[w]),
+                               np.where(tmins[1][w] == tw, np.abs(ly[w]), np.abs(gz[w])))
+    n_near = np.bincount(hit[hit >= 0], minlength=n_boxes).astype(np.int64)
+    return n_cross, n_near
 
 
 def sample_returns(model: LidarModel, hits: RayHits, reflectivity: NDArrayFloat,
