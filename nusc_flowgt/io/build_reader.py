@@ -12,9 +12,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from nusc_flowgt._types import NDArrayU8
+from nusc_flowgt._types import NDArrayAny, NDArrayU8
 from nusc_flowgt.errors import FlowGTError
-from nusc_flowgt.io.shard_reader import DAMAGED_FILE_ERRORS, ShardFile
+from nusc_flowgt.io.shard_reader import DAMAGED_FILE_ERRORS, ShardFile, ShardRows
 from nusc_flowgt.sample import Sample
 from nusc_flowgt.schema import MANIFEST_NAME, SCHEMA_VERSION
 
@@ -77,7 +77,7 @@ class BuildReader:
             raise FlowGTError(schema_mismatch_message(mpath, self.manifest))
         self._infos: dict[str, pa.Table] = {}
         self._index: dict[str, tuple[str, int]] | None = None
-        self._shards: OrderedDict[str, Any] = OrderedDict()
+        self._shards: OrderedDict[str, ShardRows] = OrderedDict()
         self._pid = os.getpid()
         self._max_open = max_open_shards
 
@@ -157,9 +157,10 @@ class BuildReader:
     def info(self, token: str) -> dict[str, Any]:
         """The infos row of a sample as a dict of Python values."""
         split, i = self._locate(token)
-        return self.infos(split).slice(i, 1).to_pylist()[0]
+        row: dict[str, Any] = self.infos(split).slice(i, 1).to_pylist()[0]
+        return row
 
-    def _shard(self, rel: str) -> Any:
+    def _shard(self, rel: str) -> ShardRows:
         if os.getpid() != self._pid:  # forked: file handles are shared with the parent, reopen
             self._shards = OrderedDict()
             self._pid = os.getpid()
@@ -195,15 +196,15 @@ class BuildReader:
         except DAMAGED_FILE_ERRORS as err:  # a damaged chunk or array description
             raise self._damaged(self.out / row["shard"], err) from None
 
-    def _read_sample(self, row: dict[str, Any], g: Any) -> Sample:
+    def _read_sample(self, row: dict[str, Any], g: ShardRows) -> Sample:
         p0, n = int(row["point_offset"]), int(row["point_count"])
         i0, m = int(row["instance_offset"]), int(row["instance_count"])
         si = int(row["shard_sample_index"])
 
-        def pts(name: str) -> np.ndarray:
+        def pts(name: str) -> NDArrayAny:
             return g.rows(name, p0, p0 + n)
 
-        def ins(name: str) -> np.ndarray:
+        def ins(name: str) -> NDArrayAny:
             return g.rows(name, i0, i0 + m)
 
         sweep_index: NDArrayU8 = pts("sweep_index")

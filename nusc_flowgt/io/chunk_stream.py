@@ -7,6 +7,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from nusc_flowgt._types import NDArrayAny
 from nusc_flowgt.io.codec import ShardCodec
 from nusc_flowgt.io.zipstore import ZipZarrWriter
 
@@ -24,7 +25,7 @@ _FILL_PROBE_BYTES: Final[int] = 4096
 _FILL_ENCODINGS: dict[tuple[str, str, tuple[int, ...]], bytes] = {}
 
 
-def _fill_encoding(encoder: Any, block: np.ndarray) -> bytes:
+def _fill_encoding(encoder: Any, block: NDArrayAny) -> bytes:
     """``encoder.encode`` of an all-zero array like ``block`` (a numcodecs codec: its config is the key)."""
     key = (json.dumps(encoder.get_config(), sort_keys=True), block.dtype.str, block.shape)
     enc = _FILL_ENCODINGS.get(key)
@@ -42,7 +43,7 @@ class ChunkStream:
     the fill value is not written (zarr reads it as the fill value).
     """
 
-    def __init__(self, out: ZipZarrWriter, name: str, trailing: tuple[int, ...], dtype: np.dtype, chunk: int,
+    def __init__(self, out: ZipZarrWriter, name: str, trailing: tuple[int, ...], dtype: np.dtype[Any], chunk: int,
                  codec: ShardCodec, fill: Any) -> None:
         self.out, self.name, self.chunk, self.fill_value = out, name, chunk, fill
         self.trailing = trailing
@@ -61,7 +62,7 @@ class ChunkStream:
             self.buf[:self.fill] = self.buf[self.start:self.start + self.fill]
             self.start = 0
 
-    def reserve(self, n: int) -> np.ndarray:
+    def reserve(self, n: int) -> NDArrayAny:
         """A writable ``(n, ...)`` view of the staging rows right after the pending ones; fill (a leading
         part of) it, then pass that part to :meth:`append`. Valid until the next ``reserve`` or ``append``.
 
@@ -78,7 +79,7 @@ class ChunkStream:
         at = self.start + self.fill
         return self.buf[at:at + n]
 
-    def append(self, rows: np.ndarray) -> None:
+    def append(self, rows: NDArrayAny) -> None:
         n = rows.shape[0]
         at = self.start + self.fill
         if n and rows.dtype == self.buf.dtype and at + n <= self.buf.shape[0] \
@@ -107,7 +108,7 @@ class ChunkStream:
                 self._write(self.buf[:self.chunk])
                 self.fill = 0
 
-    def _write(self, block: np.ndarray) -> None:
+    def _write(self, block: NDArrayAny) -> None:
         # Skip a chunk that is all fill value (the fill is 0 / False: compare the bytes, so -0.0 is kept).
         # Compressed: the encoding is a function of the bytes and lossless, so a chunk is all fill exactly
         # when its encoding equals that of an all-fill chunk (no scan of the chunk). Uncompressed: only a

@@ -7,6 +7,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from nusc_flowgt._types import NDArrayAny, NDArrayU8
 from nusc_flowgt.errors import FlowGTError
 
 
@@ -33,7 +34,7 @@ class _Uncompressed:
     clevel: Final[int] = 0
 
     @staticmethod
-    def encode(block: np.ndarray) -> np.ndarray:
+    def encode(block: NDArrayAny) -> NDArrayU8:
         return np.ascontiguousarray(block).reshape(-1).view(np.uint8)
 
 
@@ -65,21 +66,23 @@ class ShardCodec:
             raise FlowGTError(f"shard shuffle policy {self.shuffle_policy!r}: use one of {', '.join(SHUFFLE_POLICIES)}")
         object.__setattr__(self, "uncompressed", tuple(self.uncompressed))  # a list when read from JSON
 
-    def shuffle(self, dtype: np.dtype, name: str | None = None) -> str:
+    def shuffle(self, dtype: np.dtype[Any], name: str | None = None) -> str:
         """Blosc shuffle of array ``name`` of type ``dtype`` (``shuffle``, ``bitshuffle`` or ``noshuffle``)."""
         if self.shuffle_policy == "by-array" and name in SHUFFLE_BY_ARRAY:
             return SHUFFLE_BY_ARRAY[name]
         return "bitshuffle" if np.dtype(dtype).itemsize == 1 else "shuffle"
 
-    def zarr_codec(self, dtype: np.dtype, name: str | None = None) -> Any:
+    def zarr_codec(self, dtype: np.dtype[Any], name: str | None = None) -> Any:
         """The zarr ``BloscCodec`` recorded in an array's metadata; None for an uncompressed array."""
-        from zarr.codecs import BloscCodec
+        from zarr.codecs import BloscCname, BloscCodec, BloscShuffle
 
         if name in self.uncompressed:
             return None
-        return BloscCodec(cname=self.cname, clevel=self.clevel, shuffle=self.shuffle(dtype, name))
+        # the names as zarr's enums (what BloscCodec turns its string arguments into)
+        return BloscCodec(cname=BloscCname(self.cname), clevel=self.clevel,
+                          shuffle=BloscShuffle(self.shuffle(dtype, name)))
 
-    def encoder(self, dtype: np.dtype, name: str | None = None) -> Any:
+    def encoder(self, dtype: np.dtype[Any], name: str | None = None) -> Any:
         """The numcodecs ``Blosc`` that produces the same chunk bytes zarr's ``BloscCodec`` decodes
         (:class:`_Uncompressed` for an uncompressed array)."""
         from numcodecs import Blosc

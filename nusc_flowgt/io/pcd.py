@@ -22,7 +22,7 @@ def read_pcd_bin(path: Path | str, out: NDArrayF32 | None = None) -> NDArrayF32:
     """
     if out is None:
         return np.fromfile(path, dtype=np.float32).reshape(-1, PCD_BIN_FIELDS)
-    view = memoryview(out.reshape(-1)).cast("B")
+    view = out.reshape(-1).data.cast("B")
     cap = view.nbytes - view.nbytes % PCD_BIN_POINT_BYTES
     got = 0
     with open(path, "rb", buffering=0) as f:

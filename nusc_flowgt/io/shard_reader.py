@@ -8,13 +8,12 @@ import zipfile
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Final, NamedTuple
+from typing import Any, Final, NamedTuple, Protocol
 
 import numpy as np
-import numpy.typing as npt
 import pyarrow as pa
 
-from nusc_flowgt._types import NDArrayBool, NDArrayF32, NDArrayF64
+from nusc_flowgt._types import NDArrayAny, NDArrayBool, NDArrayF32, NDArrayF64, NDArrayI32, NDArrayI64
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.io.zipstore import crc32, zip_data_offset
 from nusc_flowgt.schema import shard_arrays
@@ -29,8 +28,22 @@ def open_shard(path: Path | str) -> tuple[Any, Any]:
     return zarr.open_group(store, mode="r"), store
 
 
-NDArrayI32 = npt.NDArray[np.int32]
-NDArrayI64 = npt.NDArray[np.int64]
+class ShardRows(Protocol):
+    """What :meth:`ShardFile.open` returns: a :class:`ShardFile`, or the same reads done by zarr."""
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """The root group's attributes."""
+        ...
+
+    def rows(self, name: str, start: int, stop: int) -> NDArrayAny:
+        """Rows ``start:stop`` of array ``name`` (a new array)."""
+        ...
+
+    def close(self) -> None:
+        """Close the file."""
+        ...
+
 
 #: The per-instance arrays of a shard's index (:func:`read_shard_index`, :attr:`ShardWriter.index`).
 INDEX_ARRAYS: Final[tuple[str, ...]] = ("boxes", "dynamic", "displacement", "annotated", "num_points")
@@ -113,7 +126,7 @@ class ChunkLayout(NamedTuple):
 
     shape: tuple[int, ...]
     rows: int
-    dtype: np.dtype
+    dtype: np.dtype[Any]
     fill: Any
 
 
@@ -153,11 +166,11 @@ class ShardFile:
         self._starts: dict[str, int] = {}
         self._meta: dict[str, ChunkLayout] = {}
         self._blosc: dict[str, bool] = {}
-        self._last: dict[str, tuple[int, np.ndarray]] = {}
+        self._last: dict[str, tuple[int, NDArrayAny]] = {}
         self._attrs: dict[str, Any] | None = None
 
     @classmethod
-    def open(cls, path: Path | str) -> Any:
+    def open(cls, path: Path | str) -> ShardRows:
         """A :class:`ShardFile`, or a zarr-backed reader with the same ``rows`` / ``attrs`` / ``close``."""
         try:
             reader = cls(path)
@@ -221,7 +234,7 @@ class ShardFile:
             self._blosc[name] = len(codecs) == 2
         return self._meta[name]
 
-    def _chunk(self, name: str, c: int) -> np.ndarray:
+    def _chunk(self, name: str, c: int) -> NDArrayAny:
         last = self._last.get(name)
         if last is not None and last[0] == c:
             return last[1]
@@ -238,7 +251,7 @@ class ShardFile:
         self._last[name] = (c, arr)
         return arr
 
-    def rows(self, name: str, start: int, stop: int) -> np.ndarray:
+    def rows(self, name: str, start: int, stop: int) -> NDArrayAny:
         """Rows ``start:stop`` of array ``name`` (a new array)."""
         shape, rows, dtype, _ = self.meta(name)
         stop = min(stop, shape[0])
@@ -265,7 +278,7 @@ class _ZarrShard:
         self._group, self._store = open_shard(path)
         self.attrs = dict(self._group.attrs)
 
-    def rows(self, name: str, start: int, stop: int) -> np.ndarray:
+    def rows(self, name: str, start: int, stop: int) -> NDArrayAny:
         return np.asarray(self._group[name][start:stop])
 
     def close(self) -> None:

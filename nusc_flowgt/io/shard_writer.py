@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from nusc_flowgt._types import NDArrayF32, NDArrayInt
+from nusc_flowgt._types import NDArrayAny, NDArrayF32, NDArrayInt
 from nusc_flowgt.io.chunk_stream import ChunkStream
 from nusc_flowgt.io.codec import ShardCodec
 from nusc_flowgt.io.durable import fsync_dir, remove_path
@@ -63,7 +63,7 @@ class ShardWriter:
             trailing = array_shape(spec, {"N": 0, "K": nsweeps})[1:]
             self.points[spec["name"]] = ChunkStream(self.out, spec["name"], trailing, np.dtype(spec["dtype"]),
                                                      codec.point_chunk, codec, _fill(spec["dtype"]))
-        self.instances: dict[str, list[np.ndarray]] = {s["name"]: [] for s in shard_arrays("instance")}
+        self.instances: dict[str, list[NDArrayAny]] = {s["name"]: [] for s in shard_arrays("instance")}
         self.samples: list[ShardSampleRecord] = []
         #: After :meth:`finish`: the shard's index (as :func:`~nusc_flowgt.io.shard_reader.read_shard_index`
         #: reads it back from the file).
@@ -71,14 +71,14 @@ class ShardWriter:
         self.n_points = 0
         self.n_instances = 0
 
-    def sample_buffers(self, n: int) -> dict[str, np.ndarray]:
+    def sample_buffers(self, n: int) -> dict[str, NDArrayAny]:
         """Writable ``(n, ...)`` arrays for the next sample's per-point rows, one per ``point`` array of the
         shard schema, inside the writer's staging buffers: fill them (or their first rows) and pass those
         to :meth:`add_sample`, which then encodes them where they lie instead of copying them. Valid
         until the next ``sample_buffers`` or ``add_sample``."""
         return {name: stream.reserve(n) for name, stream in self.points.items()}
 
-    def add_sample(self, token: str, point_arrays: dict[str, np.ndarray], instance_arrays: dict[str, np.ndarray],
+    def add_sample(self, token: str, point_arrays: dict[str, NDArrayAny], instance_arrays: dict[str, NDArrayAny],
                    sweep_num_points: NDArrayInt, sweep_time_lag: NDArrayF32, num_dropped_points: int) -> None:
         """Append one sample's rows.
 
@@ -115,7 +115,7 @@ class ShardWriter:
         self.n_points += n
         self.n_instances += m
 
-    def _sample_arrays(self) -> dict[str, np.ndarray]:
+    def _sample_arrays(self) -> dict[str, NDArrayAny]:
         p, k = len(self.samples), self.nsweeps
         snp = np.zeros((p, k), np.int32)
         lag = np.full((p, k), np.nan, np.float32)

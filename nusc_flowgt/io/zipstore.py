@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import struct
 from pathlib import Path
-from typing import Any, Final, NamedTuple
+from typing import Any, BinaryIO, Final, NamedTuple
 
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.io.durable import SyncedWriter
@@ -28,10 +28,12 @@ class _HashingWriter(SyncedWriter):
         return super().write(data)
 
 
-try:  # CRC-32 of the zip entries: ISA-L's SIMD implementation (about 7x zlib's), the same values
-    from isal.isal_zlib import crc32
+# CRC-32 of the zip entries (written here, checked by the shard reader): ISA-L's SIMD implementation
+# (about 7x zlib's), the same values. Exported (``as crc32``) for the readers.
+try:
+    from isal.isal_zlib import crc32 as crc32
 except ImportError:  # pragma: no cover - isal is a dependency; zlib gives the same numbers, slower
-    from zlib import crc32
+    from zlib import crc32 as crc32
 
 #: Past these, a zip needs zip64 records: entries in the directory, and 32-bit sizes and offsets.
 _ZIP64_ENTRIES: Final[int] = 0xFFFF
@@ -42,7 +44,7 @@ _DOS_DATE, _DOS_TIME = (1 << 5) | 1, 0
 _PAD_EXTRA_ID: Final[int] = 0xD935
 
 
-def zip_data_offset(f: Any, header_offset: int, what: str) -> int:
+def zip_data_offset(f: BinaryIO, header_offset: int, what: str) -> int:
     """Where the data of a zip entry start in the open binary file ``f``: after its local header
     (at ``header_offset``), file name and extra field (``what`` names the entry in the error)."""
     f.seek(header_offset)
@@ -51,7 +53,7 @@ def zip_data_offset(f: Any, header_offset: int, what: str) -> int:
         raise FlowGTError(f"{what} has no local zip header: the file is corrupted; run `flowgt validate` on its "
                           "build and rebuild what it names")
     name_len, extra_len = struct.unpack("<HH", header[26:30])
-    return header_offset + 30 + name_len + extra_len
+    return header_offset + 30 + int(name_len) + int(extra_len)
 
 
 class _StoredZip:
