@@ -23,6 +23,8 @@ import pyarrow as pa
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
+    import xxhash
+
 SCHEMA_VERSION = "3"
 MANIFEST_NAME = "manifest.json"
 SHARD_FORMAT = "flowgt-shard"
@@ -102,7 +104,7 @@ def canonical_json(obj: Any) -> str:
 DIGEST: Final[str] = "xxh3_128"
 
 
-def new_digest() -> Any:
+def new_digest() -> xxhash.xxh3_128:
     """A fresh :data:`DIGEST` hasher (``update(bytes)``, ``hexdigest()``)."""
     import xxhash
 
@@ -236,7 +238,7 @@ def _check_shard(out: Path, entry: dict[str, Any], nsweeps: int, rows: list[dict
     except Exception as err:  # noqa: BLE001
         return [f"{rel}: cannot be opened as a zipped Zarr group ({err})"]
     try:
-        attrs = dict(group.attrs)
+        attrs: dict[str, Any] = dict(group.attrs)     # values checked against the schema just below
         if attrs.get("format") != SHARD_FORMAT or attrs.get("schema_version") != SCHEMA_VERSION:
             problems.append(f"{rel}: attributes format/schema_version are {attrs.get('format')!r}/"
                             f"{attrs.get('schema_version')!r}, expected {SHARD_FORMAT!r}/{SCHEMA_VERSION!r}")
@@ -252,6 +254,9 @@ def _check_shard(out: Path, entry: dict[str, Any], nsweeps: int, rows: list[dict
                 arr = group[name]
             except KeyError:
                 problems.append(f"{rel}: array '{name}' missing")
+                continue
+            if not isinstance(arr, zarr.Array):
+                problems.append(f"{rel}: '{name}' is a group, schema says an array")
                 continue
             arrays[name] = arr
             if np.dtype(arr.dtype) != np.dtype(spec["dtype"]):
@@ -291,6 +296,11 @@ def validate_build(out: Path | str, *, deep: bool = True,
                    progress: Callable[[int, int], None] | None = None) -> list[str]:
     """Check a build folder against ``data_schema/`` and its manifest's checksums and counts.
 
+    The steps, in order: the manifest itself (:func:`_manifest_problems`; nothing else is checked
+    when it fails), the infos files (:func:`_check_infos`), the manifest's counts against its
+    entries and the infos rows (:func:`_count_problems`), the shard files (:func:`_check_shards`),
+    files in ``shards/`` and ``infos/`` the manifest does not list (:func:`_unlisted_files`).
+
     Args:
         out: the build folder (holding ``manifest.json``).
         deep: also open every shard and check arrays, dtypes, shapes and per-sample offsets.
@@ -300,10 +310,29 @@ def validate_build(out: Path | str, *, deep: bool = True,
         Human-readable problems, one per line (relative paths); empty when the build is valid.
     """
     out = Path(out)
+    manifest, problems = _manifest_problems(out)
+    if manifest is None or problems:
+        return problems
+    config = manifest["config"]
+    if manifest["config_sha256"] != hashlib.sha256(canonical_json(config).encode()).hexdigest():
+        problems.append(f"{MANIFEST_NAME}: config_sha256 does not match config")
+    nsweeps = int(config.get("nsweeps", -1))
+    files = _FileProgress(len(manifest["infos"]) + len(manifest["shards"]), progress)
+    infos_problems, rows_by_shard, n_rows = _check_infos(out, manifest, files)
+    problems += infos_problems
+    problems += _count_problems(manifest, rows_by_shard, n_rows, problems)
+    problems += _check_shards(out, manifest, files, nsweeps, rows_by_shard, deep)
+    problems += _unlisted_files(out, manifest)
+    return problems
+
+
+def _manifest_problems(out: Path) -> tuple[dict[str, Any] | None, list[str]]:
+    """The build's manifest and the problems of the manifest itself: unreadable (then None), a field
+    missing or of the wrong JSON type, another format or schema version."""
     manifest, problems = read_json_object(out / MANIFEST_NAME, MANIFEST_NAME,
                                           f"{out.name} is not a finished flowgt build")
     if manifest is None:
-        return problems
+        return None, problems
     problems = json_field_problems(manifest, load_schema("manifest")["fields"], "manifest")
     if manifest.get("format") != BUILD_FORMAT:
         problems.append(f"{MANIFEST_NAME}: format is {manifest.get('format')!r}, expected {BUILD_FORMAT!r}")
@@ -311,29 +340,36 @@ def validate_build(out: Path | str, *, deep: bool = True,
         problems.append(f"{MANIFEST_NAME}: schema_version {manifest.get('schema_version')!r}, "
                         f"this software reads {SCHEMA_VERSION!r}: rebuild it with `flowgt build-infos ... "
                         f"--out {out} --overwrite`")
-    if problems:
-        return problems
-    config = manifest["config"]
-    if manifest["config_sha256"] != hashlib.sha256(canonical_json(config).encode()).hexdigest():
-        problems.append(f"{MANIFEST_NAME}: config_sha256 does not match config")
-    nsweeps = int(config.get("nsweeps", -1))
+    return manifest, problems
 
-    rows_by_shard: dict[str, list[dict[str, Any]]] = {}
-    n_rows = 0
-    n_files, checked = len(manifest["infos"]) + len(manifest["shards"]), 0
 
-    def counted(entries: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+class _FileProgress:
+    """The ``progress`` of :func:`validate_build`: told ``(0, total)`` at once, then ``(checked, total)``
+    as the check of each file listed in the manifest ends."""
+
+    def __init__(self, total: int, progress: Callable[[int, int], None] | None) -> None:
+        self.total, self.checked, self.progress = total, 0, progress
+        if progress is not None:
+            progress(0, total)
+
+    def each(self, entries: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
         """The entries; ``progress`` is told as each one's check ends."""
-        nonlocal checked
         for entry in entries:
             yield entry
-            checked += 1
-            if progress is not None:
-                progress(checked, n_files)
+            self.checked += 1
+            if self.progress is not None:
+                self.progress(self.checked, self.total)
 
-    if progress is not None:
-        progress(0, n_files)
-    for entry in counted(manifest["infos"]):
+
+def _check_infos(out: Path, manifest: dict[str, Any], files: _FileProgress
+                 ) -> tuple[list[str], dict[str, list[dict[str, Any]]], int]:
+    """The infos files of the manifest: present, checksum, Parquet schema, row count, classes, split of
+    each row. Returns the problems, the readable files' rows by shard (``token``, ``split``, ``shard``,
+    ``shard_sample_index`` and the offsets / counts) and the number of rows read."""
+    problems: list[str] = []
+    rows_by_shard: dict[str, list[dict[str, Any]]] = {}
+    n_rows = 0
+    for entry in files.each(manifest["infos"]):
         path = out / entry["path"]
         if not path.is_file():
             problems.append(f"{entry['path']}: missing")
@@ -352,6 +388,15 @@ def validate_build(out: Path | str, *, deep: bool = True,
             if row["split"] != entry["split"]:
                 problems.append(f"{entry['path']}: row of sample {row['token']} has split {row['split']!r}")
             rows_by_shard.setdefault(row["shard"], []).append(row)
+    return problems, rows_by_shard, n_rows
+
+
+def _count_problems(manifest: dict[str, Any], rows_by_shard: dict[str, list[dict[str, Any]]], n_rows: int,
+                    found: list[str]) -> list[str]:
+    """The manifest's splits and ``counts`` against its entries, and the shards the infos rows point at
+    against those it lists. ``counts.samples`` is checked against the ``n_rows`` infos rows only where
+    the problems ``found`` so far name no infos file (otherwise the rows are short for that reason)."""
+    problems: list[str] = []
     counts = manifest["counts"]
     if sorted(manifest["splits"]) != sorted(e["split"] for e in manifest["infos"]):
         problems.append(f"{MANIFEST_NAME}: splits {manifest['splits']} differ from the infos entries")
@@ -366,10 +411,17 @@ def validate_build(out: Path | str, *, deep: bool = True,
                        ("skipped_samples", len(manifest["skipped_samples"]))):
         if counts[key] != total:
             problems.append(f"{MANIFEST_NAME}: counts.{key} is {counts[key]}, the entries add up to {total}")
-    if n_rows != counts["samples"] and not any("infos" in p or ".parquet" in p for p in problems):
+    if n_rows != counts["samples"] and not any("infos" in p or ".parquet" in p for p in found + problems):
         problems.append(f"{MANIFEST_NAME}: counts.samples is {counts['samples']}, the infos hold {n_rows} rows")
+    return problems
 
-    for entry in counted(manifest["shards"]):
+
+def _check_shards(out: Path, manifest: dict[str, Any], files: _FileProgress, nsweeps: int,
+                  rows_by_shard: dict[str, list[dict[str, Any]]], deep: bool) -> list[str]:
+    """The shard files of the manifest: present, size, checksum, and with ``deep`` their contents
+    (:func:`_check_shard`, against the infos rows that point at each)."""
+    problems: list[str] = []
+    for entry in files.each(manifest["shards"]):
         path = out / entry["path"]
         if not path.is_file():
             problems.append(f"{entry['path']}: missing")
@@ -381,7 +433,13 @@ def validate_build(out: Path | str, *, deep: bool = True,
             continue
         if deep:
             problems += _check_shard(out, entry, nsweeps, rows_by_shard.get(entry["path"], []))
-    listed = shard_paths | {e["path"] for e in manifest["infos"]}
+    return problems
+
+
+def _unlisted_files(out: Path, manifest: dict[str, Any]) -> list[str]:
+    """Files in ``shards/`` and ``infos/`` that the manifest does not list."""
+    listed = {e["path"] for e in manifest["shards"]} | {e["path"] for e in manifest["infos"]}
+    problems: list[str] = []
     for sub in ("shards", "infos"):
         for f in sorted((out / sub).glob("*")) if (out / sub).is_dir() else []:
             rel = f"{sub}/{f.name}"
