@@ -6,7 +6,7 @@ box at every sweep; ground points lie on a plane below every box's bottom face. 
 returned :class:`~nusc_flowgt.sample.Sample` (instance, segment, flow, flow_valid, motions,
 motion_valid, boxes, boxes_sweep, box_source, dynamic flags) is what
 :func:`nusc_flowgt.gt.labels.compute_sample_gt` gives for those points and tracks with the build's
-default :class:`~nusc_flowgt.gt.labels.GTConfig`; the time lags are
+default :class:`~nusc_flowgt.gt.config.GTConfig`; the time lags are
 :func:`nusc_flowgt.gt.labels.time_lag_seconds` and the keyframe velocity is the devkit's ``box_velocity`` rule
 (:func:`nusc_flowgt.plan.annotation_velocity`) rotated to W as the build's infos do. The Sample is
 assembled field by field as :meth:`nusc_flowgt.io.BuildReader.read` assembles a stored one, so a test

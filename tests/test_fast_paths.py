@@ -28,7 +28,8 @@ from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import make_transform, quat_from_yaw, quat_to_rotmat
 from nusc_flowgt.gt import (GTConfig, LabelPlan, Track, assign_points_to_boxes, compute_sample_gt, plan_sample_gt,
                             point_flows)
-from nusc_flowgt.gt.labels import FLOW_NOISE, MAX_GROUPS, TIE_TOLERANCE_M, _flow_table
+from nusc_flowgt.gt.membership import MAX_GROUPS, TIE_TOLERANCE_M
+from nusc_flowgt.gt.motion import FLOW_NOISE, flow_table
 from nusc_flowgt.io import (_ALL_ROWS, SHUFFLE_BY_ARRAY, UNCOMPRESSED_ARRAYS, ShardCodec, ShardFile, ShardWriter,
                             time_lag_seconds)
 from nusc_flowgt.schema import array_shape, shard_arrays, file_digest
@@ -229,7 +230,7 @@ def test_flow_kernel_is_the_float32_formula_of_the_flow_table_to_the_bit(dtype: 
             motions[i, j] = make_transform(rot, rng.uniform(-10, 10, 3))
     motions[1, 1] = make_transform(np.eye(3), [FLOW_NOISE / 2, 0, 0])   # under the noise floor: static
     valid = rng.random((m, k)) > 0.2
-    table, mv = _flow_table(motions, valid, q.reshape(-1, 3))
+    table, mv = flow_table(motions, valid, q.reshape(-1, 3))
     mk = rng.integers(-1, m * k, n).astype(np.int32)
     pts = (q.reshape(-1, 3)[np.maximum(mk, 0)] + rng.normal(0, 2, (n, 3))).astype(dtype)
     flow, fvalid = np.full((n, 3), np.nan, np.float32), np.zeros(n, bool)

@@ -1,6 +1,6 @@
-"""Compiled (numba) passes of a build: membership, labels and flows (:mod:`nusc_flowgt.gt.labels`),
-moving a sweep's points to W and finding their cells (:func:`sweep_to_W`, used by
-:mod:`nusc_flowgt.build`), and the per-box math of one sample (poses in W, rectification transforms,
+"""Compiled (numba) passes of a build: membership, labels and flows (:mod:`nusc_flowgt.gt.membership`,
+:mod:`nusc_flowgt.gt.motion`, :mod:`nusc_flowgt.gt.labels`), moving a sweep's points to W and finding
+their cells (:func:`sweep_to_W`, used by :mod:`nusc_flowgt.build`), and the per-box math of one sample (poses in W, rectification transforms,
 flow table, grid layout), which numpy's many small-array calls made slow.
 
 Plain loops, no temporaries per point. The arithmetic is plain IEEE float64 / float32 in a fixed
@@ -14,24 +14,24 @@ The callers fix the dtypes, so few signatures are compiled: points ``(N, D >= 3)
 float32 or float64 (one signature each), everything else one dtype as documented. Compiled code is
 cached in ``__pycache__`` (``cache=True``): a new process loads it instead of compiling it.
 
-The definitions (membership rule, flow formula, rectification) live in :mod:`nusc_flowgt.gt.labels`;
-this module holds only their loops.
+The definitions live in :mod:`nusc_flowgt.gt.membership` (membership rule) and
+:mod:`nusc_flowgt.gt.motion` (flow formula, rectification); this module holds only their loops.
 """
 from __future__ import annotations
 
 import numba
 import numpy as np
-import numpy.typing as npt
 
-NDArrayI32 = npt.NDArray[np.int32]
+from nusc_flowgt._types import (NDArrayBool, NDArrayF32, NDArrayF64, NDArrayFloat, NDArrayI32, NDArrayI64, NDArrayInt,
+                                NDArrayU8)
 
 #: Rows :func:`sweep_to_W` moves at a time (its ``(4, rows)`` float32 columns then fit in the L1 cache).
 SWEEP_BLOCK_ROWS = 2048
 
 
 @numba.njit(cache=True, nogil=True)
-def grid_cells(ix0: npt.NDArray[np.int64], ix1: npt.NDArray[np.int64], iy0: npt.NDArray[np.int64],
-               iy1: npt.NDArray[np.int64], box_g: npt.NDArray[np.int64], ny: int, cells: int, groups: int
+def grid_cells(ix0: NDArrayI64, ix1: NDArrayI64, iy0: NDArrayI64,
+               iy1: NDArrayI64, box_g: NDArrayI64, ny: int, cells: int, groups: int
                ) -> tuple[NDArrayI32, NDArrayI32, NDArrayI32]:
     """The cell tables of :func:`member_boxes` from the cell rectangles of ``B`` boxes.
 
@@ -80,11 +80,11 @@ def grid_cells(ix0: npt.NDArray[np.int64], ix1: npt.NDArray[np.int64], iy0: npt.
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def member_boxes(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64],
-                 ny: int, group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32, multi_start: NDArrayI32,
-                 multi_box: NDArrayI32, box: npt.NDArray[np.float64], margin: float, margin_below: float,
+def member_boxes(pts: NDArrayFloat, grp: NDArrayU8, grid: NDArrayF64,
+                 ny: int, group_offset: NDArrayI64, cell_box: NDArrayI32, multi_start: NDArrayI32,
+                 multi_box: NDArrayI32, box: NDArrayF64, margin: float, margin_below: float,
                  tie: float, box_id: NDArrayI32, out: NDArrayI32) -> None:
-    """Membership of each point in the boxes of a BEV grid (``_BoxGrid`` of :mod:`~nusc_flowgt.gt.labels`).
+    """Membership of each point in the boxes of a BEV grid (:class:`~nusc_flowgt.gt.membership.BoxGrid`).
 
     Per point ``i``, in one pass, :func:`_cell_of` finds its cell and :func:`_box_of` tests the
     cell's candidate boxes:
@@ -126,8 +126,8 @@ def member_boxes(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def cell_entries(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid: npt.NDArray[np.float64], ny: int,
-                 group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32, entry: NDArrayI32) -> None:
+def cell_entries(pts: NDArrayFloat, grp: NDArrayU8, grid: NDArrayF64, ny: int,
+                 group_offset: NDArrayI64, cell_box: NDArrayI32, entry: NDArrayI32) -> None:
     """``entry[i] = cell_box[key of point i]`` (the cell lookup of :func:`member_boxes`) for every point.
 
     Args:
@@ -140,12 +140,12 @@ def cell_entries(pts: npt.NDArray[np.floating], grp: npt.NDArray[np.uint8], grid
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def labels_from_entries(pts: npt.NDArray[np.floating], entry: NDArrayI32, multi_start: NDArrayI32,
-                        multi_box: NDArrayI32, box: npt.NDArray[np.float64], margin: float, margin_below: float,
-                        tie: float, box_id: NDArrayI32, instance_of: NDArrayI32, segment_of: npt.NDArray[np.uint8],
-                        table: npt.NDArray[np.float32], motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32,
-                        segment: npt.NDArray[np.uint8], flow: npt.NDArray[np.float32],
-                        flow_valid: npt.NDArray[np.bool_], box_points: npt.NDArray[np.int64]) -> None:
+def labels_from_entries(pts: NDArrayFloat, entry: NDArrayI32, multi_start: NDArrayI32,
+                        multi_box: NDArrayI32, box: NDArrayF64, margin: float, margin_below: float,
+                        tie: float, box_id: NDArrayI32, instance_of: NDArrayI32, segment_of: NDArrayU8,
+                        table: NDArrayF32, motion_valid: NDArrayBool, instance: NDArrayInt,
+                        segment: NDArrayU8, flow: NDArrayF32,
+                        flow_valid: NDArrayBool, box_points: NDArrayI64) -> None:
     """The membership of :func:`member_boxes` from each point's cell entry, and the labels of every point
     from its box: background first for all (:func:`background_into`), then :func:`_member_into` for the
     points inside a box (only those whose cell lists candidates are tested).
@@ -167,8 +167,8 @@ def labels_from_entries(pts: npt.NDArray[np.floating], entry: NDArrayI32, multi_
 # The two passes of labels_from_entries are separate functions: compiled as one, the member loop runs
 # several times slower (measured), and each fill loop here compiles to wide stores.
 @numba.njit(cache=True, nogil=True)
-def background_into(instance: NDArrayI32, segment: npt.NDArray[np.uint8], flow: npt.NDArray[np.float32],
-                     flow_valid: npt.NDArray[np.bool_]) -> None:
+def background_into(instance: NDArrayInt, segment: NDArrayU8, flow: NDArrayF32,
+                     flow_valid: NDArrayBool) -> None:
     """Every point background: instance -1, segment 0, flow 0, flow valid (``flow`` C-contiguous)."""
     n = instance.shape[0]
     for i in range(n):
@@ -183,12 +183,12 @@ def background_into(instance: NDArrayI32, segment: npt.NDArray[np.uint8], flow: 
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _members_into(pts: npt.NDArray[np.floating], entry: NDArrayI32, multi_start: NDArrayI32, multi_box: NDArrayI32,
-                  box: npt.NDArray[np.float64], margin: float, margin_below: float, tie: float, box_id: NDArrayI32,
-                  instance_of: NDArrayI32, segment_of: npt.NDArray[np.uint8], table: npt.NDArray[np.float32],
-                  motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32, segment: npt.NDArray[np.uint8],
-                  flow: npt.NDArray[np.float32], flow_valid: npt.NDArray[np.bool_],
-                  box_points: npt.NDArray[np.int64]) -> None:
+def _members_into(pts: NDArrayFloat, entry: NDArrayI32, multi_start: NDArrayI32, multi_box: NDArrayI32,
+                  box: NDArrayF64, margin: float, margin_below: float, tie: float, box_id: NDArrayI32,
+                  instance_of: NDArrayI32, segment_of: NDArrayU8, table: NDArrayF32,
+                  motion_valid: NDArrayBool, instance: NDArrayInt, segment: NDArrayU8,
+                  flow: NDArrayF32, flow_valid: NDArrayBool,
+                  box_points: NDArrayI64) -> None:
     """:func:`_member_into` for every point inside a box (the others are left as they are)."""
     for i in range(pts.shape[0]):
         v = entry[i]
@@ -201,13 +201,13 @@ def _members_into(pts: npt.NDArray[np.floating], entry: NDArrayI32, multi_start:
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _grid_consts(grid: npt.NDArray[np.float64], ny: int) -> tuple[int, float, float, float, float, float]:
+def _grid_consts(grid: NDArrayF64, ny: int) -> tuple[int, float, float, float, float, float]:
     """``ny + 2``, ``x0``, ``y0``, ``1 / cell``, ``nx + 1``, ``ny + 1`` of a :func:`member_boxes` grid."""
     return ny + 2, grid[0], grid[1], 1.0 / grid[2], grid[3], grid[4]
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _cell_key(x: float, y: float, x0: float, y0: float, inv: float, lastx: float, lasty: float, nyb: int) -> int:
+def _cell_key(x: float, y: float, x0: float, y0: float, inv: float, lastx: float, lasty: float, nyb: int) -> np.int32:
     """The key of float64 point ``x, y`` within its group's cells (:func:`member_boxes`), int32.
 
     The clamped cell coordinates are converted to int32, not int64: x86-64 has SIMD conversions of
@@ -223,16 +223,17 @@ def _cell_key(x: float, y: float, x0: float, y0: float, inv: float, lastx: float
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _cell_of(pts: npt.NDArray[np.floating], i: int, grp: npt.NDArray[np.uint8], x0: float, y0: float, inv: float,
-             lastx: float, lasty: float, nyb: int, group_offset: npt.NDArray[np.int64], cell_box: NDArrayI32) -> int:
+def _cell_of(pts: NDArrayFloat, i: int, grp: NDArrayU8, x0: float, y0: float, inv: float,
+             lastx: float, lasty: float, nyb: int, group_offset: NDArrayI64, cell_box: NDArrayI32) -> int:
     """``cell_box[key of point i]`` (:func:`member_boxes`)."""
-    return cell_box[group_offset[grp[i]] + _cell_key(np.float64(pts[i, 0]), np.float64(pts[i, 1]), x0, y0, inv,
-                                                     lastx, lasty, nyb)]
+    entry: int = cell_box[group_offset[grp[i]] + _cell_key(np.float64(pts[i, 0]), np.float64(pts[i, 1]), x0, y0,
+                                                           inv, lastx, lasty, nyb)]
+    return entry
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _box_of(pts: npt.NDArray[np.floating], i: int, v: int, multi_start: NDArrayI32, multi_box: NDArrayI32,
-            box: npt.NDArray[np.float64], margin: float, margin_below: float, tie: float) -> int:
+def _box_of(pts: NDArrayFloat, i: int, v: int, multi_start: NDArrayI32, multi_box: NDArrayI32,
+            box: NDArrayF64, margin: float, margin_below: float, tie: float) -> int:
     """Pass 2 of :func:`member_boxes` for point ``i`` with cell entry ``v``: its box row, -1 for none."""
     if v == -1:
         return -1
@@ -253,12 +254,13 @@ def _box_of(pts: npt.NDArray[np.floating], i: int, v: int, multi_start: NDArrayI
         for j in range(st, en):
             ok, depth = _slack(box, multi_box[j], px, py, pz, margin, margin_below)
             if ok and depth >= best - tie:
-                return multi_box[j]
+                winner: int = multi_box[j]
+                return winner
     return -1
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _slack(box: npt.NDArray[np.float64], b: int, px: float, py: float, pz: float, margin: float,
+def _slack(box: NDArrayF64, b: int, px: float, py: float, pz: float, margin: float,
            margin_below: float) -> tuple[bool, float]:
     """Whether float64 point ``p`` is in box row ``b`` of :func:`member_boxes` (every slack ``s_0, s_1,
     s_top, s_bottom >= 0``; False for NaN) and its depth against the un-enlarged box,
@@ -276,8 +278,8 @@ def _slack(box: npt.NDArray[np.float64], b: int, px: float, py: float, pz: float
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _flow_into(pts: npt.NDArray[np.floating], i: int, table: npt.NDArray[np.float32], mk: int,
-               flow: npt.NDArray[np.float32]) -> None:
+def _flow_into(pts: NDArrayFloat, i: int, table: NDArrayF32, mk: int,
+               flow: NDArrayF32) -> None:
     """``flow[i] = (R - I) (p - q) + (R q + t - q)`` in float32 from row ``mk`` of the flow table
     (``R - I`` row-major, ``R q + t - q``, ``q``, moving flag); exactly 0 where the flag is 0.
 
@@ -301,9 +303,9 @@ def _flow_into(pts: npt.NDArray[np.floating], i: int, table: npt.NDArray[np.floa
 
 
 @numba.njit(cache=True, nogil=True)
-def flows_into(pts: npt.NDArray[np.floating], mk: NDArrayI32, table: npt.NDArray[np.float32],
-               motion_valid: npt.NDArray[np.bool_], flow: npt.NDArray[np.float32],
-               flow_valid: npt.NDArray[np.bool_]) -> None:
+def flows_into(pts: NDArrayFloat, mk: NDArrayI32, table: NDArrayF32,
+               motion_valid: NDArrayBool, flow: NDArrayF32,
+               flow_valid: NDArrayBool) -> None:
     """Flow and validity of every point: for ``mk[i] >= 0`` (flat ``m * K + k``) ``flow[i]`` by
     :func:`_flow_into` and ``flow_valid[i] = motion_valid[mk[i]]``; for ``mk[i] < 0`` 0 and True.
 
@@ -317,9 +319,9 @@ def flows_into(pts: npt.NDArray[np.floating], mk: NDArrayI32, table: npt.NDArray
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _flow_valid_into(pts: npt.NDArray[np.floating], i: int, b: int, table: npt.NDArray[np.float32],
-                     motion_valid: npt.NDArray[np.bool_], flow: npt.NDArray[np.float32],
-                     flow_valid: npt.NDArray[np.bool_]) -> None:
+def _flow_valid_into(pts: NDArrayFloat, i: int, b: int, table: NDArrayF32,
+                     motion_valid: NDArrayBool, flow: NDArrayF32,
+                     flow_valid: NDArrayBool) -> None:
     """``flow[i]`` and ``flow_valid[i]`` of point ``i`` of flat box ``b``: by :func:`_flow_into` and
     ``motion_valid[b]``; for ``b < 0`` (background) 0 and True."""
     if b < 0:
@@ -333,11 +335,11 @@ def _flow_valid_into(pts: npt.NDArray[np.floating], i: int, b: int, table: npt.N
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _member_into(pts: npt.NDArray[np.floating], i: int, b: int, instance_of: NDArrayI32,
-                 segment_of: npt.NDArray[np.uint8], table: npt.NDArray[np.float32],
-                 motion_valid: npt.NDArray[np.bool_], instance: NDArrayI32, segment: npt.NDArray[np.uint8],
-                 flow: npt.NDArray[np.float32], flow_valid: npt.NDArray[np.bool_],
-                 box_points: npt.NDArray[np.int64]) -> None:
+def _member_into(pts: NDArrayFloat, i: int, b: int, instance_of: NDArrayI32,
+                 segment_of: NDArrayU8, table: NDArrayF32,
+                 motion_valid: NDArrayBool, instance: NDArrayInt, segment: NDArrayU8,
+                 flow: NDArrayF32, flow_valid: NDArrayBool,
+                 box_points: NDArrayI64) -> None:
     """Labels of point ``i`` of flat box ``b >= 0`` (``m * K + k``): ``instance_of[b]``, ``segment_of[b]``,
     flow and validity as :func:`flows_into`, ``box_points[b] += 1``."""
     instance[i] = instance_of[b]
@@ -347,9 +349,9 @@ def _member_into(pts: npt.NDArray[np.floating], i: int, b: int, instance_of: NDA
 
 
 @numba.njit(cache=True, nogil=True)
-def sweep_to_W(raw: npt.NDArray[np.float32], rot: npt.NDArray[np.float32], trans: npt.NDArray[np.float32],
-               identity: bool, grid: npt.NDArray[np.float64], ny: int, key0: int, cell_box: NDArrayI32,
-               xyz: npt.NDArray[np.float32], intensity: npt.NDArray[np.float32], entry: NDArrayI32) -> int:
+def sweep_to_W(raw: NDArrayF32, rot: NDArrayF32, trans: NDArrayF32,
+               identity: bool, grid: NDArrayF64, ny: int, key0: int, cell_box: NDArrayI32,
+               xyz: NDArrayF32, intensity: NDArrayF32, entry: NDArrayI32) -> int:
     """Move one sweep's rows to W, dropping rows with a NaN / inf ``x, y, z`` or intensity, and look up
     the cell entry of each kept point in the sweep's group of a :func:`member_boxes` grid.
 
@@ -396,7 +398,7 @@ def sweep_to_W(raw: npt.NDArray[np.float32], rot: npt.NDArray[np.float32], trans
 # The loops of sweep_to_W are separate functions, each simple enough to compile to SIMD code (the cell
 # lookup written as one loop, key and gather together, ran about 3 times slower than the two loops, measured).
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _column_keys(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], n: int, grid: npt.NDArray[np.float64],
+def _column_keys(xs: NDArrayF32, ys: NDArrayF32, n: int, grid: NDArrayF64,
                  ny: int, key0: int, key: NDArrayI32) -> None:
     """``key[i] = key0 + key of (xs[i], ys[i])`` (:func:`_cell_key`) for ``i < n``."""
     nyb, x0, y0, inv, lastx, lasty = _grid_consts(grid, ny)
@@ -413,9 +415,9 @@ def _entries_of_keys(key: NDArrayI32, n: int, cell_box: NDArrayI32) -> None:
 
 
 @numba.njit(cache=True, nogil=True)
-def _columns_to_W(flat: npt.NDArray[np.float32], n: int, rot: npt.NDArray[np.float32],
-                  trans: npt.NDArray[np.float32], identity: bool, xs: npt.NDArray[np.float32],
-                  ys: npt.NDArray[np.float32], zs: npt.NDArray[np.float32], ws: npt.NDArray[np.float32]) -> None:
+def _columns_to_W(flat: NDArrayF32, n: int, rot: NDArrayF32,
+                  trans: NDArrayF32, identity: bool, xs: NDArrayF32,
+                  ys: NDArrayF32, zs: NDArrayF32, ws: NDArrayF32) -> None:
     """:func:`sweep_to_W`'s transform of all ``n`` rows of ``flat`` (``(5 n,)``) into columns ``xs``, ``ys``,
     ``zs`` and intensity ``ws`` (rows with non-finite values included)."""
     if identity:
@@ -440,8 +442,8 @@ def _columns_to_W(flat: npt.NDArray[np.float32], n: int, rot: npt.NDArray[np.flo
 
 
 @numba.njit(cache=True, nogil=True)
-def _any_non_finite(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], zs: npt.NDArray[np.float32],
-                    ws: npt.NDArray[np.float32], n: int) -> bool:
+def _any_non_finite(xs: NDArrayF32, ys: NDArrayF32, zs: NDArrayF32,
+                    ws: NDArrayF32, n: int) -> bool:
     """Whether any of the first ``n`` values of the columns is NaN / inf (``v - v`` is 0 only for finite
     ``v``). A non-finite ``x``, ``y`` or ``z`` makes every transformed coordinate non-finite (its product
     by a coefficient, even 0, is NaN / inf), so the transformed columns tell as much as the rows."""
@@ -452,8 +454,8 @@ def _any_non_finite(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], zs
 
 
 @numba.njit(cache=True, nogil=True)
-def _keep_finite_rows(raw: npt.NDArray[np.float32], xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32],
-                      zs: npt.NDArray[np.float32], ws: npt.NDArray[np.float32]) -> int:
+def _keep_finite_rows(raw: NDArrayF32, xs: NDArrayF32, ys: NDArrayF32,
+                      zs: NDArrayF32, ws: NDArrayF32) -> int:
     """Move the columns' values of the rows of ``raw`` whose ``x, y, z`` and intensity are finite to the
     front (in order); returns how many."""
     j = 0
@@ -468,9 +470,9 @@ def _keep_finite_rows(raw: npt.NDArray[np.float32], xs: npt.NDArray[np.float32],
 
 
 @numba.njit(cache=True, nogil=True)
-def _interleave_into(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], zs: npt.NDArray[np.float32],
-                     ws: npt.NDArray[np.float32], n: int, flat: npt.NDArray[np.float32],
-                     intensity: npt.NDArray[np.float32]) -> None:
+def _interleave_into(xs: NDArrayF32, ys: NDArrayF32, zs: NDArrayF32,
+                     ws: NDArrayF32, n: int, flat: NDArrayF32,
+                     intensity: NDArrayF32) -> None:
     """``flat[3 i + 0, 1, 2] = xs[i], ys[i], zs[i]`` and ``intensity[i] = ws[i]`` for ``i < n`` (columns back
     to ``(n, 3)`` rows)."""
     for i in range(n):
@@ -486,8 +488,8 @@ def _interleave_into(xs: npt.NDArray[np.float32], ys: npt.NDArray[np.float32], z
 # batched matrix products, whose summation differs with the CPU's BLAS / SIMD paths.
 
 @numba.njit(cache=True, nogil=True)
-def poses_in_frame(a: npt.NDArray[np.float64], c: npt.NDArray[np.float64], q: npt.NDArray[np.float64],
-                   out: npt.NDArray[np.float64]) -> None:
+def poses_in_frame(a: NDArrayF64, c: NDArrayF64, q: NDArrayF64,
+                   out: NDArrayF64) -> None:
     """``out[n] = a @ [R(q[n]) | c[n]]``: poses given by centers and quaternions, moved into ``a``'s frame.
 
     ``R(q)`` is :func:`~nusc_flowgt.geometry.quat_to_rotmat`'s matrix of ``q / |q|`` (``|q|`` =
@@ -523,7 +525,7 @@ def poses_in_frame(a: npt.NDArray[np.float64], c: npt.NDArray[np.float64], q: np
 
 
 @numba.njit(cache=True, nogil=True)
-def rectify_into(t: npt.NDArray[np.float64], valid: npt.NDArray[np.bool_], out: npt.NDArray[np.float64]) -> None:
+def rectify_into(t: NDArrayF64, valid: NDArrayBool, out: NDArrayF64) -> None:
     """``out[m, k] = t[m, 0] @ inv(t[m, k])`` where ``valid[m, k]`` (and ``k > 0``), else the identity.
 
     With ``A = t[m, 0]``, ``B = t[m, k]`` rigid: ``R_ij = (A_i0 B_j0 + A_i1 B_j1) + A_i2 B_j2``
@@ -549,9 +551,9 @@ def rectify_into(t: npt.NDArray[np.float64], valid: npt.NDArray[np.bool_], out: 
 
 
 @numba.njit(cache=True, nogil=True)
-def flow_table_into(mot: npt.NDArray[np.float64], valid: npt.NDArray[np.bool_], ref: npt.NDArray[np.float64],
-                    noise: float, table: npt.NDArray[np.float32]) -> None:
-    """The flow table of :func:`~nusc_flowgt.gt.labels._flow_table`, row by row.
+def flow_table_into(mot: NDArrayF64, valid: NDArrayBool, ref: NDArrayF64,
+                    noise: float, table: NDArrayF32) -> None:
+    """The flow table of :func:`~nusc_flowgt.gt.motion.flow_table`, row by row.
 
     Row ``r``: ``q = float64(float32(ref[r]))``, ``A = R - I``, ``delta_i = ((A_i0 q_0 + A_i1 q_1) + A_i2 q_2)
     + t_i``; each of ``A`` (row-major, 9) and ``delta`` (3) with ``|value| < noise`` set to 0, all 12 set to
@@ -583,11 +585,11 @@ def flow_table_into(mot: npt.NDArray[np.float64], valid: npt.NDArray[np.bool_], 
 
 
 @numba.njit(cache=True, nogil=True)
-def grid_layout(c: npt.NDArray[np.float64], r: npt.NDArray[np.float64], he: npt.NDArray[np.float64], pad: float,
-                min_cell: float, max_cells: int, box: npt.NDArray[np.float64]
-                ) -> tuple[float, float, float, int, int, npt.NDArray[np.int64], npt.NDArray[np.int64],
-                           npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-    """The layout of a prefilter grid (``_BoxGrid.build`` of :mod:`~nusc_flowgt.gt.labels`) of ``B`` boxes.
+def grid_layout(c: NDArrayF64, r: NDArrayF64, he: NDArrayF64, pad: float,
+                min_cell: float, max_cells: int, box: NDArrayF64
+                ) -> tuple[float, float, float, int, int, NDArrayI64, NDArrayI64,
+                           NDArrayI64, NDArrayI64]:
+    """The layout of a prefilter grid (:meth:`~nusc_flowgt.gt.membership.BoxGrid.build`) of ``B`` boxes.
 
     Each box's BEV half extents ``ex = ((|r_00| he_0 + |r_01| he_1) + |r_02| he_z) + pad`` (``ey`` with row 1),
     ``he_z = max(he_top, he_bottom)`` (the larger of the box's two z extents from its centre);

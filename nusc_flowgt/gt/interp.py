@@ -36,7 +36,7 @@ from typing import Final, NamedTuple, Sequence
 
 import numpy as np
 
-from nusc_flowgt._types import NDArrayF64, NDArrayI64, NDArrayU8
+from nusc_flowgt._types import NDArrayF64, NDArrayI64, NDArrayInt, NDArrayU8
 from nusc_flowgt.constants import BoxSource
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import slerp
@@ -129,7 +129,7 @@ class SweepBoxes(NamedTuple):
     sizes: NDArrayF64
     source: NDArrayU8
 
-    def take(self, rows: NDArrayI64, cols: NDArrayI64) -> "SweepBoxes":
+    def take(self, rows: NDArrayInt, cols: NDArrayInt) -> "SweepBoxes":
         """The boxes of tracks ``rows`` ``(M',)`` at query times ``cols`` ``(S',)``, in those orders
         (the same values as querying those tracks at those times anew: every box depends only on
         its own track and time)."""
@@ -178,7 +178,7 @@ class PackedTracks:
                 tangents[i, :k] = center_tangents(t.times_us, t.centers)
         return cls(times, counts, centers, quats, sizes, tangents)
 
-    def boxes_at(self, query_us: NDArrayI64, method: str, outside: str) -> SweepBoxes:
+    def boxes_at(self, query_us: NDArrayInt, method: str, outside: str) -> SweepBoxes:
         """Boxes of every track at every query time ``(S,)`` int64 us (e.g. all sweeps of a scene,
         then :meth:`SweepBoxes.take` per sample)."""
         check_interp_options(method, outside)
