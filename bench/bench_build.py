@@ -52,7 +52,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from _devkit_reference import devkit_labels  # noqa: E402  (bench/ is on sys.path when run as a script)
-from nusc_flowgt.build import BuildConfig, BuildProgress, build_infos  # noqa: E402
+from nusc_flowgt.build import BuildConfig, BuildProgress, Manifest, build_infos  # noqa: E402
 from nusc_flowgt.io import SyncedWriter, advise_files, prefetch, read_pcd_bin  # noqa: E402
 
 TRAINVAL_SAMPLES = 34_149
@@ -175,7 +175,7 @@ class BuildRun(NamedTuple):
     cpu: float           # CPU seconds after the table load
     sys: float           # of which system (kernel) seconds
     tables: float        # table-load seconds
-    manifest: dict[str, Any]
+    manifest: Manifest
     first_sample: float  # seconds from the table load to the first finished sample (worker start-up)
 
 
@@ -273,7 +273,7 @@ def main() -> None:
     t_build_tables, manifest = runs[-1].tables, runs[-1].manifest
     t_ref, c_ref = float(np.median([r[0] for r in ref_runs])), float(np.median([r[1] for r in ref_runs]))
     t_floor, c_floor = float(np.median([r[0] for r in floor_runs])), float(np.median([r[1] for r in floor_runs]))
-    n = manifest["counts"]["samples"]
+    n = manifest.counts.samples
     nr = len(ref_tokens)
     # per-round ratios: (reference per sample) / (build per sample), (build) / (floor); wall and CPU
     speed_rounds = [(rr[0] / nr) / (br.wall / n) for br, rr in zip(runs, ref_runs)]
@@ -293,14 +293,14 @@ def main() -> None:
     # 5. the GT math alone (nusc_flowgt.gt.compute_sample_gt) on the same samples, for the breakdown
     c_gt = gt_math_seconds(nusc, data)
 
-    c = manifest["counts"]
+    c = manifest.counts
     per_build = t_build / n
     per_ref = t_ref / len(ref_tokens)
     per_floor = t_floor / n
-    ratio_bytes = c["shard_bytes"] / c["input_bytes"]
+    ratio_bytes = c.shard_bytes / c.input_bytes
     print()
     print(f"dataset: {len(nusc.scene)} scenes, {n} samples, {len(files)} sweeps, {pts_per_sweep:,.0f} points/sweep, "
-          f"{boxes_per_sample:.1f} boxes/sample, {c['points'] / n:,.0f} points/sample")
+          f"{boxes_per_sample:.1f} boxes/sample, {c.points / n:,.0f} points/sample")
     print(f"table load (devkit, same for all, excluded below): {t_tables:.2f} s here, "
           f"{t_build_tables:.2f} s inside build-infos")
     print(f"per sample, one core    wall ms    CPU ms   (after a warm-up; median of {reps} round(s))")
@@ -329,8 +329,8 @@ def main() -> None:
     print("  against the floor of stops 12-14 (each shard written whole after its reads, then fsynced): "
           f"{plain_floor:.2f}x "
           "(floor " + " ".join(f"{f[0] / n * 1e3:.1f}" for f in plain_runs) + " ms/sample)")
-    print(f"shard / input bytes   : {ratio_bytes:6.3f}    (target <= 0.75; {c['shard_bytes'] / 1e6:.1f} MB / "
-          f"{c['input_bytes'] / 1e6:.1f} MB)")
+    print(f"shard / input bytes   : {ratio_bytes:6.3f}    (target <= 0.75; {c.shard_bytes / 1e6:.1f} MB / "
+          f"{c.input_bytes / 1e6:.1f} MB)")
     print(f"peak RSS: main process {rss_main_mb:.0f} MB (devkit tables included), "
           f"largest worker {rss_child_mb:.0f} MB")
     proj = TRAINVAL_SAMPLES * per_build / 2

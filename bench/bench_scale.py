@@ -63,7 +63,7 @@ def timed_build(data: Path, out: Path, executor: str, workers: int) -> tuple[flo
     t0 = time.perf_counter()
     m = build_infos(data, VERSION, out, workers=workers, executor=executor, progress=progress)
     t1 = time.perf_counter()
-    return t1 - t0, marks[-1] - marks[0], int(m.counts["samples"])
+    return t1 - t0, marks[-1] - marks[0], m.counts.samples
 
 
 def main() -> None:

@@ -80,10 +80,10 @@ def _build_infos_cmd(
                                skip_invalid=skip_invalid, splits=wanted, progress=progress,
                                executor=executor, ray_address=ray_address, overwrite=overwrite)
     c = manifest.counts
-    ratio = c["shard_bytes"] / c["input_bytes"] if c["input_bytes"] else math.nan
-    out_console.print(f"[green]done[/green]: {c['scenes']} scenes, {c['samples']} samples, {c['points']:,} points "
-                      f"({c['dropped_nan_points']} non-finite dropped, {c['skipped_samples']} samples skipped); "
-                      f"shards {c['shard_bytes'] / 1e6:.1f} MB = {ratio:.2f}x the input .pcd.bin bytes -> {out}")
+    ratio = c.shard_bytes / c.input_bytes if c.input_bytes else math.nan
+    out_console.print(f"[green]done[/green]: {c.scenes} scenes, {c.samples} samples, {c.points:,} points "
+                      f"({c.dropped_nan_points} non-finite dropped, {c.skipped_samples} samples skipped); "
+                      f"shards {c.shard_bytes / 1e6:.1f} MB = {ratio:.2f}x the input .pcd.bin bytes -> {out}")
 
 
 def _codec_text(codec: dict[str, Any]) -> str:

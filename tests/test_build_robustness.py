@@ -98,10 +98,10 @@ def test_skip_invalid_skips_affected_samples_and_records_them(tmp_path: Path, sy
     root, bad, _ = _damaged(tmp_path, synthetic_mini, nusc)
     out = tmp_path / "out"
     m = build_infos(root, VERSION, out, splits=list(SPLITS), skip_invalid=True)
-    assert {e["token"] for e in m["skipped_samples"]} == set(bad)
-    assert m["counts"]["skipped_samples"] == len(bad)
-    for e in m["skipped_samples"]:
-        assert all(any(p.startswith(f) for p in e["problems"]) for f in bad[e["token"]])
+    assert {e.token for e in m.skipped_samples} == set(bad)
+    assert m.counts.skipped_samples == len(bad)
+    for e in m.skipped_samples:
+        assert all(any(p.startswith(f) for p in e.problems) for f in bad[e.token])
     r = BuildReader(out)
     kept = set(r.sample_tokens(SPLITS[0]))
     assert kept == set(_val_samples(nusc)) - set(bad)
@@ -189,7 +189,7 @@ def test_a_rebuild_with_another_nsweeps_is_refused_unless_overwrite(tmp_path: Pa
 
 
 def test_identity_diff_names_each_setting() -> None:
-    from nusc_flowgt.build import _identity, identity_diff
+    from nusc_flowgt.build.journal import _identity, identity_diff
     from nusc_flowgt.gt import GTConfig
 
     a = _identity(BuildConfig(), VERSION, ["mini_val"])
@@ -206,7 +206,7 @@ def test_a_config_recorded_without_box_margin_below_reads_as_every_face_alike(tm
     """Builds from before ``gt.box_margin_below`` enlarged the bottom face by ``box_margin`` too: their
     recorded config reads so, and a build over one names the setting that differs (it still needs
     --overwrite: its manifest is not the one this config writes)."""
-    from nusc_flowgt.build import _as_recorded_now, _check_out, _identity, identity_diff
+    from nusc_flowgt.build.journal import _as_recorded_now, _check_out, _identity, identity_diff
     from nusc_flowgt.gt import GTConfig
 
     now = _identity(BuildConfig(), VERSION, ["mini_val"])
@@ -235,7 +235,7 @@ def test_a_config_recorded_without_box_margin_below_reads_as_every_face_alike(tm
 @pytest.mark.parametrize("code, full", [(errno.ENOENT, False), (errno.EACCES, False), (errno.EIO, False),
                                         (errno.ENOSPC, True), (errno.EDQUOT, True)])
 def test_an_io_error_names_its_errno_and_file_and_only_enospc_is_a_full_disk(code: int, full: bool) -> None:
-    from nusc_flowgt.build import _os_error_message
+    from nusc_flowgt.build.run import _os_error_message
 
     path = "/data/out/shards/.tmp-scene-0553.zarr.zip"
     msg = _os_error_message(OSError(code, os.strerror(code), path))
@@ -294,7 +294,7 @@ def test_non_finite_points_are_dropped_and_counted(tmp_path: Path, synthetic_min
     pts.tofile(path)
     out = tmp_path / "out"
     m = build_infos(root, VERSION, out, splits=list(SPLITS))
-    assert m["counts"]["dropped_nan_points"] == 6
+    assert m.counts.dropped_nan_points == 6
     r = BuildReader(out)
     info = r.info(token)
     assert info["num_dropped_points"] == 6
@@ -308,7 +308,7 @@ def test_a_sweep_file_that_grows_during_the_build_is_reported(tmp_path: Path, sy
                                                               monkeypatch: pytest.MonkeyPatch) -> None:
     # The rows of each sample are sized from the files before they are read: a file that changes in
     # between must stop the build with its name (and never write past the sample's rows).
-    import nusc_flowgt.build as build_mod
+    import nusc_flowgt.build.scene as build_mod
 
     read = build_mod.read_pcd_bin
     victim: list[Path] = []
@@ -421,8 +421,8 @@ def test_resume_rebuilds_a_scene_whose_inputs_changed(tmp_path: Path, ref: Path,
     path = materialize(root / rel)
     path.write_bytes(path.read_bytes()[:-20])  # one point less, still a valid file
     m = build_infos(root, VERSION, out, splits=list(SPLITS), resume=True)
-    changed = [e["scene"] for e in m["shards"]
-               if e["xxh3_128"] != next(r["xxh3_128"] for r in manifest["shards"] if r["scene"] == e["scene"])]
+    changed = [e.scene for e in m.shards
+               if e.digest != next(r["xxh3_128"] for r in manifest["shards"] if r["scene"] == e.scene)]
     assert changed == [nusc.get("scene", nusc.get("sample", token)["scene_token"])["name"]]
     assert BuildReader(out).info(token)["point_count"] == BuildReader(ref).info(token)["point_count"] - 1
     assert validate_build(out) == []

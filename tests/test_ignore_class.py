@@ -283,7 +283,8 @@ def test_a_build_of_an_older_schema_is_refused_with_what_to_do(tmp_path: Path) -
 
 def test_over_an_older_build_a_new_one_needs_overwrite(tmp_path: Path) -> None:
     """Its shards hold other instances: never resumed or silently redone, replaced with --overwrite."""
-    from nusc_flowgt.build import BuildConfig, _check_out, _identity
+    from nusc_flowgt.build import BuildConfig
+    from nusc_flowgt.build.journal import _check_out, _identity
 
     now = _identity(BuildConfig(), "v1.0-mini", ["mini_val"])
     (tmp_path / "manifest.json").write_text(json.dumps({
