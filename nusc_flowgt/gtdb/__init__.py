@@ -18,7 +18,8 @@ from nusc_flowgt.gtdb.boxes import bev_overlap, box_to_transform, points_in_box,
 from nusc_flowgt.gtdb.build import build_gtdb
 from nusc_flowgt.gtdb.entries import EntryBatch, extract_entries
 from nusc_flowgt.gtdb.sampler import SequenceGTSampler, first_collisions
-from nusc_flowgt.gtdb.store import GTDatabase, read_gtdb_manifest, validate_gtdb
+from nusc_flowgt.gtdb.reader import GTDatabase, read_gtdb_manifest
+from nusc_flowgt.gtdb.validate import validate_gtdb
 
 __all__ = [
     "EntryBatch", "GTDatabase", "SequenceGTSampler", "bev_overlap", "box_to_transform", "build_gtdb",

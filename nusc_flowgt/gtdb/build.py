@@ -19,7 +19,8 @@ from typing import Any, Callable
 from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.executor import ExecutorConfig, run_tasks
 from nusc_flowgt.gtdb.entries import EntryBatch, extract_entries
-from nusc_flowgt.gtdb.store import (GTDB_DIR, MANIFEST_NAME, read_gtdb_manifest, save_part, write_gtdb)
+from nusc_flowgt.gtdb.reader import read_gtdb_manifest
+from nusc_flowgt.gtdb.store import GTDB_DIR, MANIFEST_NAME, save_part, write_gtdb
 from nusc_flowgt.io import BuildReader, fsync_dir, remove_path, write_atomic
 from nusc_flowgt.lock import FolderLock, busy_hint
 from nusc_flowgt.schema import DIGEST, canonical_json, file_digest

@@ -41,7 +41,7 @@ from nusc_flowgt.errors import FlowGTError
 from nusc_flowgt.geometry import inv_transform, make_transform
 from nusc_flowgt.gt import assign_points_to_boxes, point_flows
 from nusc_flowgt.gtdb.boxes import bev_overlap, box_to_transform, rotz, transform_to_box
-from nusc_flowgt.gtdb.store import GTDatabase
+from nusc_flowgt.gtdb.reader import GTDatabase
 from nusc_flowgt.sample import Sample
 
 
