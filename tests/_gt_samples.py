@@ -10,7 +10,9 @@ default :class:`~nusc_flowgt.gt.config.GTConfig`; the time lags are
 :func:`nusc_flowgt.gt.labels.time_lag_seconds` and the keyframe velocity is the devkit's ``box_velocity`` rule
 (:func:`nusc_flowgt.plan.annotation_velocity`) rotated to W as the build's infos do. The Sample is
 assembled field by field as :meth:`nusc_flowgt.io.BuildReader.read` assembles a stored one, so a test
-on it runs on GT a build would store.
+on it runs on GT a build would store. The steps other hand-made scenes share are here too:
+:func:`keyframe_track`, :func:`keyframes_before`, :func:`keyframe_velocity` and :func:`labelled_sample`
+(the GT and the assembly).
 
 The scene is drawn so that the GT code labels it as intended: objects never overlap at any sweep,
 points lie well inside their box (``|local| <= 0.47`` of each size), and the ground lies at least
@@ -81,11 +83,76 @@ def _place(rng: np.random.Generator, m: int, extent: float,
     return centers
 
 
-def _track(times_us: np.ndarray, W_T_O: np.ndarray, global_T_W: np.ndarray, size: np.ndarray) -> Track:
-    """GLOBAL-frame :class:`Track` of box poses ``W_T_O`` ``(A, 4, 4)`` at ``times_us`` ``(A,)`` (ascending)."""
+def keyframe_track(times_us: np.ndarray, W_T_O: np.ndarray, global_T_W: np.ndarray, size: np.ndarray) -> Track:
+    """GLOBAL-frame :class:`Track` of box poses ``W_T_O`` ``(A, 4, 4)`` at ``times_us`` ``(A,)`` int64 us
+    (ascending), size ``(3,)`` ``w, l, h`` at every annotation; ``global_T_W`` ``(4, 4)``."""
     g_T_o = matmul(global_T_W, W_T_O)
     return Track(times_us=times_us, centers=g_T_o[:, :3, 3], quats=rotmat_to_quat(g_T_o[:, :3, :3]),
                  sizes=np.repeat(size[None], len(times_us), axis=0))
+
+
+def keyframes_before(oldest_lag_s: float) -> int:
+    """How many keyframes before this one (at least 1) an instance annotated since before the window
+    needs so that every sweep of a window reaching ``oldest_lag_s`` s back lies inside its annotations."""
+    return max(1, math.ceil(oldest_lag_s * 1e6 / KEYFRAME_INTERVAL_US - 1e-9))
+
+
+def keyframe_velocity(track: Track, key_j: np.ndarray, token: str, global_T_W: np.ndarray) -> np.ndarray:
+    """``(3,)`` float64 m/s velocity in W of ``track`` at this keyframe, as a build's infos hold it.
+
+    The track's annotations are at keyframes ``key_j`` ``(A,)`` (``t + j * KEYFRAME_INTERVAL_US``,
+    ascending, 0 among them), linked ``prev`` / ``next`` as the devkit's tables link them; the velocity
+    is the devkit's ``box_velocity`` rule (:func:`nusc_flowgt.plan.annotation_velocity`) in GLOBAL,
+    rotated to W by ``global_T_W`` ``(4, 4)``. ``token`` names the keyframe samples."""
+    g_c = track.centers
+    sample_time = {f"{token}-key{j}": int(t) for j, t in zip(key_j, track.times_us)}
+    recs = {f"a{j}": {"token": f"a{j}", "sample_token": f"{token}-key{j}", "translation": g_c[n].tolist(),
+                      "prev": f"a{j - 1}" if n > 0 else "", "next": f"a{j + 1}" if n + 1 < len(key_j) else ""}
+            for n, j in enumerate(key_j)}
+    v_global = annotation_velocity(recs["a0"], recs, sample_time)
+    assert v_global is not None
+    return matmul(np.asarray(v_global, dtype=np.float64)[None], global_T_W[:3, :3])[0]   # W_R_global v
+
+
+def labelled_sample(xyz: np.ndarray, sweep_index: np.ndarray, intensity: np.ndarray, sweep_times_us: np.ndarray,
+                    global_T_W: np.ndarray, tracks: list[Track], annotated: np.ndarray, nsweeps: int, *,
+                    token: str, scene: str, instance_tokens: list[str], instance_class: list[str],
+                    velocity: np.ndarray, num_lidar_pts: np.ndarray, attribute: list[str]) -> Sample:
+    """The :class:`Sample` of a hand-made scene, its GT from the real GT code.
+
+    Every GT array (instance, segment, flow, flow_valid, motions, motion_valid, boxes, boxes_sweep,
+    box_source, dynamic flags) is what :func:`compute_sample_gt` with ``GTConfig()`` gives for the
+    points and tracks, as a build computes it (on the stored float32 coordinates); the time lags are
+    :func:`time_lag_seconds`; the fields are assembled as :meth:`nusc_flowgt.io.BuildReader.read`
+    assembles a stored sample.
+
+    Args:
+        xyz: ``(N, 3)`` float32 points in W. sweep_index: ``(N,)`` uint8, each ``< S``.
+        intensity: ``(N,)`` intensities.
+        sweep_times_us: ``(S,)`` int64 sweep timestamps, ``[0]`` the keyframe's (and the sample's).
+        global_T_W: ``(4, 4)`` float64 keyframe LIDAR_TOP frame in global.
+        tracks: ``M`` GLOBAL-frame tracks. annotated: ``(M,)`` bool, annotated at this keyframe.
+        nsweeps: the build's window length ``K`` (``>= S``).
+        token, scene, instance_tokens, instance_class, attribute: the sample's and instances' names.
+        velocity: ``(M, 3)`` m/s in W. num_lidar_pts: ``(M,)`` the annotations' point counts.
+    """
+    gt = compute_sample_gt(xyz, sweep_index, sweep_times_us, global_T_W, tracks, annotated, nsweeps, GTConfig())
+    t_key = int(sweep_times_us[0])
+    lag32 = time_lag_seconds(t_key, sweep_times_us)
+    n = xyz.shape[0]
+    points = np.empty((n, 5), np.float32)
+    points[:, :3] = xyz
+    points[:, 3] = intensity
+    points[:, 4] = lag32[sweep_index] if n else 0
+    return Sample(
+        token=token, scene=scene, timestamp=t_key, global_T_W=global_T_W, num_sweeps=len(sweep_times_us),
+        points=points, sweep_index=sweep_index, instance=gt.instance.astype(np.int32), segment=gt.segment,
+        flow=gt.flow, flow_valid=gt.flow_valid, instance_tokens=instance_tokens, instance_class=instance_class,
+        instance_dynamic=gt.dynamic, instance_annotated=annotated,
+        motions=gt.motions, motion_valid=gt.motion_valid, boxes=gt.boxes, boxes_sweep=gt.boxes_sweep,
+        box_source=gt.box_source, velocity=np.asarray(velocity).astype(np.float32),
+        num_lidar_pts=np.asarray(num_lidar_pts).astype(np.int32), attribute=attribute,
+    )
 
 
 def make_synthetic_sample(
@@ -159,7 +226,7 @@ def make_synthetic_sample(
 
     # Annotations (2 Hz keyframes): annotated instances from before the window to the next keyframe,
     # vanished ones up to the keyframe before this one (at least two, so the window's boxes extrapolate).
-    n_prev = max(1, math.ceil(float(lags[-1]) * 1e6 / KEYFRAME_INTERVAL_US - 1e-9))
+    n_prev = keyframes_before(float(lags[-1]))
     key_j = np.arange(-n_prev - 1, 2)                                    # keyframes t + j * interval
     key_us = KEYFRAME_US + key_j * KEYFRAME_INTERVAL_US
     g_T_w = random_global_T_W(rng) if global_T_W is None else np.asarray(global_T_W, dtype=np.float64)
@@ -167,20 +234,11 @@ def make_synthetic_sample(
     ann_boxes = boxes_at(centers, (KEYFRAME_US - key_us) * 1e-6)          # (M, J, 7) in W
     ann_poses = make_transform(rotz(ann_boxes[..., 6]), ann_boxes[..., :3])
     tracks, velocity = [], np.full((m_total, 3), np.nan)
-    sample_time = {f"{token}-key{j}": int(t) for j, t in zip(key_j, key_us)}
     for i in range(m_total):
         keep = key_j >= -n_prev if annotated[i] else key_j < 0             # vanished: n_prev + 1 >= 2 of them
-        tracks.append(_track(key_us[keep], ann_poses[i, keep], g_T_w, sizes[i]))
+        tracks.append(keyframe_track(key_us[keep], ann_poses[i, keep], g_T_w, sizes[i]))
         if annotated[i]:
-            # the keyframe annotation with its neighbours, as the devkit's tables link them
-            g_c = tracks[-1].centers
-            js = key_j[keep]
-            recs = {f"a{j}": {"token": f"a{j}", "sample_token": f"{token}-key{j}", "translation": g_c[n].tolist(),
-                              "prev": f"a{j - 1}" if n > 0 else "", "next": f"a{j + 1}" if n + 1 < len(js) else ""}
-                    for n, j in enumerate(js)}
-            v_global = annotation_velocity(recs["a0"], recs, sample_time)
-            assert v_global is not None
-            velocity[i] = matmul(np.asarray(v_global, dtype=np.float64)[None], g_T_w[:3, :3])[0]  # W_R_global v
+            velocity[i] = keyframe_velocity(tracks[-1], key_j[keep], token, g_T_w)
 
     # The scene's points: inside each object's box at each sweep (box frame -> W), then the ground.
     sweep_boxes = boxes_at(centers, lags)                                  # (M, S, 7) in W
@@ -200,23 +258,9 @@ def make_synthetic_sample(
         part_sweep += [np.full(m_total * points_per_sweep, k), np.full(int((bg_sweep == k).sum()), k)]
     xyz = np.concatenate(parts).astype(np.float32)                         # (N, 3) W, sweep 0 first
     sweep_index = np.concatenate(part_sweep).astype(np.uint8)              # (N,)
-    n = xyz.shape[0]
-
-    # The GT, as a build computes it (on the stored float32 coordinates), and the Sample as read back.
-    gt = compute_sample_gt(xyz, sweep_index, sweep_times, g_T_w, tracks, annotated, k_all, GTConfig())
-    lag32 = time_lag_seconds(KEYFRAME_US, sweep_times)
-    points = np.empty((n, 5), np.float32)
-    points[:, :3] = xyz
-    points[:, 3] = rng.uniform(0, 100, size=n)
-    points[:, 4] = lag32[sweep_index] if n else 0
-    return Sample(
-        token=token, scene="scene-synthetic", timestamp=KEYFRAME_US, global_T_W=g_T_w, num_sweeps=k_real,
-        points=points, sweep_index=sweep_index, instance=gt.instance.astype(np.int32), segment=gt.segment,
-        flow=gt.flow, flow_valid=gt.flow_valid,
-        instance_tokens=[f"{token}-inst{i}" for i in range(m_total)], instance_class=names,
-        instance_dynamic=gt.dynamic, instance_annotated=annotated,
-        motions=gt.motions, motion_valid=gt.motion_valid, boxes=gt.boxes, boxes_sweep=gt.boxes_sweep,
-        box_source=gt.box_source, velocity=velocity.astype(np.float32),
-        num_lidar_pts=np.where(annotated, points_per_sweep, 0).astype(np.int32),
-        attribute=["" for _ in range(m_total)],
-    )
+    intensity = rng.uniform(0, 100, size=xyz.shape[0])
+    return labelled_sample(
+        xyz, sweep_index, intensity, sweep_times, g_T_w, tracks, annotated, k_all, token=token,
+        scene="scene-synthetic", instance_tokens=[f"{token}-inst{i}" for i in range(m_total)], instance_class=names,
+        velocity=velocity, num_lidar_pts=np.where(annotated, points_per_sweep, 0),
+        attribute=["" for _ in range(m_total)])
