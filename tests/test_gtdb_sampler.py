@@ -30,8 +30,9 @@ def empty_target(nsweeps: int = 10, num_sweeps: int | None = None) -> object:
     """A target sample with one far-away parked car and sparse ground points."""
     rng = np.random.default_rng(7)
     bg = np.c_[rng.uniform(-40, 40, (400, 2)), np.full(400, -1.8)]
+    sweeps = nsweeps if num_sweeps is None else num_sweeps      # ground points only in sweeps the sample has
     return make_sample([Obj((45.0, 45.0, -1.0), token="tgt-car")], nsweeps=nsweeps, num_sweeps=num_sweeps,
-                       token="tgt", background=bg, background_sweep=rng.integers(0, nsweeps, 400), seed=11)
+                       token="tgt", background=bg, background_sweep=rng.integers(0, sweeps, 400), seed=11)
 
 
 def pasted_view(a, j):

@@ -7,9 +7,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from _gtdb_samples import DT, Obj, box_at, make_db, make_sample
+from _gtdb_samples import DT, Obj, box_at, make_db, make_sample, pose
 
 import nusc_flowgt.gtdb.store as store
+from nusc_flowgt.constants import BoxSource
 from nusc_flowgt.gtdb import GTDatabase, bev_overlap, extract_entries, points_in_box, validate_gtdb
 from nusc_flowgt.schema import file_digest
 
@@ -38,6 +39,8 @@ def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]:
 
 
 def test_entries_hold_the_source_points_in_the_keyframe_box_frame(built) -> None:
+    """What the database stores equals the closed form of each object (boxes, motions, velocity, point
+    counts), so a GT or a database error fails here."""
     root, samples = built
     db = GTDatabase(root)
     s = samples[0]
@@ -45,36 +48,47 @@ def test_entries_hold_the_source_points_in_the_keyframe_box_frame(built) -> None
     assert db.sample_tokens.tolist()[:4] == ["s0"] * 4
     for e_id, i in enumerate(range(4)):
         e = db[e_id]
+        o = OBJS[i]
+        b0 = box_at(o, 0)                                     # closed-form keyframe box: the entry's frame
+        np.testing.assert_allclose(e.box[0], b0, atol=1e-9)
         sel = s.instance == i
         order = np.lexsort((np.arange(sel.sum()), s.sweep_index[sel]))
-        want = local(s.points[sel][order], s.boxes[i])
+        want = local(s.points[sel][order], b0)
         np.testing.assert_allclose(e.xyz, want, atol=1e-5)
         np.testing.assert_array_equal(e.sweep_index, s.sweep_index[sel][order])
         np.testing.assert_array_equal(e.intensity, s.points[sel][order, 3])
         np.testing.assert_allclose(e.time_lag, e.sweep_index * DT, atol=1e-6)
         # Flow in the box frame is the W flow rotated; rectified points land in the keyframe box.
-        c, sn = np.cos(s.boxes[i, 6]), np.sin(s.boxes[i, 6])
+        c, sn = np.cos(b0[6]), np.sin(b0[6])
         f = s.flow[sel][order]
         np.testing.assert_allclose(e.flow, np.c_[c * f[:, 0] + sn * f[:, 1], -sn * f[:, 0] + c * f[:, 1], f[:, 2]],
                                    atol=1e-5)
-        half = np.array([s.boxes[i, 4], s.boxes[i, 3], s.boxes[i, 5]]) / 2
+        assert e.flow_valid.all()
+        half = np.array([b0[4], b0[3], b0[5]]) / 2
         assert np.all(np.abs(e.xyz + e.flow) <= half + 1e-4)
         # Motion in the box frame: R_box @ p_box == p_box + flow_box.
         t = e.motion[0, e.sweep_index].astype(np.float64)
         np.testing.assert_allclose(np.einsum("nij,nj->ni", t[:, :3, :3], e.xyz) + t[:, :3, 3], e.xyz + e.flow,
                                    atol=1e-4)
-        # Relative boxes: closed form of the constant-velocity, constant-turn object.
-        o = OBJS[i]
+        # Relative boxes and motions: closed form of the constant-velocity, constant-turn object. An object
+        # first seen at sweep 3 (bus, first_sweep_missing=4) is annotated from this keyframe on: the GT
+        # (GTConfig: outside="extrapolate", extrapolated_valid=True) extrapolates its track to the older
+        # sweeps, so it has boxes (the closed form) and valid motions there, but no points at sweeps >= 4.
+        last = 10 if o.first_sweep_missing is None else o.first_sweep_missing
+        np.testing.assert_array_equal(e.num_points_sweep[0], [o.points_per_sweep] * last + [0] * (10 - last))
+        assert e.box_source[0, 0] == BoxSource.EXACT
+        older = BoxSource.EXTRAPOLATED if o.first_sweep_missing else BoxSource.INTERPOLATED
+        assert (e.box_source[0, 1:] == older).all()
+        assert e.motion_valid[0].all()
         for k in range(10):
-            if o.first_sweep_missing is not None and k >= o.first_sweep_missing:
-                assert np.isnan(e.box_rel[0, k]).all() and not e.motion_valid[0, k]
-                assert e.num_points_sweep[0, k] == 0
-                continue
             bk = box_at(o, k)
-            np.testing.assert_allclose(e.box_rel[0, k, :3], local(bk[None, :3], s.boxes[i])[0], atol=1e-9)
+            np.testing.assert_allclose(e.box_rel[0, k, :3], local(bk[None, :3], b0)[0], atol=1e-9)
             np.testing.assert_allclose(e.box_rel[0, k, 3], -o.yaw_rate * k * DT, atol=1e-9)
+            # box_T_W (b0 @ inv(bk)) W_T_box = inv(bk) @ b0
+            np.testing.assert_allclose(e.motion[0, k], np.linalg.inv(pose(bk[:3], bk[6])) @ pose(b0[:3], b0[6]),
+                                       atol=1e-5)
         np.testing.assert_allclose(e.velocity[0], local(np.r_[o.velocity, 0.0][None], np.r_[0, 0, 0, 0, 0, 0,
-                                                                                               s.boxes[i, 6]])[0],
+                                                                                               b0[6]])[0],
                                    atol=1e-5)
     assert db[0].dynamic[0] and not db[2].dynamic[0]
     np.testing.assert_allclose(db[0].displacement[0], 10.0 * 9 * DT, rtol=1e-5)

@@ -231,7 +231,7 @@ def test_ignore_instances_are_not_in_the_evaluated_gt_boxes() -> None:
 
     boxes, classes = gt_boxes_for_eval(FlowDetConfig(), _mixed_sample())
     assert classes == ["car"]
-    np.testing.assert_allclose(boxes, [[10.2, 0.2, -0.8, 2.0, 4.5, 1.6, 0.0]])
+    np.testing.assert_allclose(boxes, [[10.2, 0.2, -0.8, 2.0, 4.5, 1.6, 0.0]], atol=1e-9)   # the GT box, float rounding
 
 
 def test_ignore_objects_are_not_gt_database_entries() -> None:
