@@ -24,7 +24,7 @@ from nusc_flowgt.constants import CATEGORY_TO_DETECTION, detection_class
 from nusc_flowgt.geometry import quat_from_yaw, rotmat_to_quat, transform_from_pose
 from nusc_flowgt.synthetic import lidar as lidar_mod
 from nusc_flowgt.synthetic.catalog import LogInfo
-from nusc_flowgt.synthetic.world import (
+from nusc_flowgt.synthetic.state import (
     ObjectStates, SceneWorld, ego_poses_global, ground_plane_global, object_states, road_polygons_global,
     static_boxes_global,
 )
@@ -196,7 +196,9 @@ def _log_start_us(log: LogInfo) -> int:
 def lidar_calibration() -> tuple[list[float], list[float]]:
     """``(translation, rotation_wxyz)`` of LIDAR_TOP in the ego frame (``ego_T_lidar``)."""
     yaw, pitch, roll = (math.radians(a) for a in LIDAR_YAW_PITCH_ROLL_DEG)
-    cz, sz, cy, sy, cx, sx = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
+    cz, sz = math.cos(yaw), math.sin(yaw)
+    cy, sy = math.cos(pitch), math.sin(pitch)
+    cx, sx = math.cos(roll), math.sin(roll)
     rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1.0]])
     ry = np.array([[cy, 0, sy], [0, 1.0, 0], [-sy, 0, cy]])
     rx = np.array([[1.0, 0, 0], [0, cx, -sx], [0, sx, cx]])

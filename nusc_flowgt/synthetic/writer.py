@@ -40,7 +40,9 @@ from nusc_flowgt.synthetic.scene_writer import (
     count_points_in_annotation, generate_scene, lidar_calibration, lidar_to_global_devkit,
 )
 from nusc_flowgt.synthetic.summary import LoadedSummary, SyntheticSummary, summarize_loaded
-from nusc_flowgt.synthetic.tables import Record, TABLE_NAMES, fixed_tables, make_token, write_json, write_map_png, write_table
+from nusc_flowgt.synthetic.tables import (
+    TABLE_NAMES, Record, fixed_tables, make_token, write_json, write_map_png, write_table,
+)
 
 __all__ = [
     "FORMAT_VERSION", "KEYFRAME_EVERY", "MANIFEST", "MAP_RESOLUTION", "STAGING_PREFIX", "SWEEP_HZ", "TILE_M",
