@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nusc_flowgt._types import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayInt, NDArrayStr, NDArrayU8
+from nusc_flowgt._types import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayI64, NDArrayInt, NDArrayStr, NDArrayU8
 from nusc_flowgt.constants import DETECTION_CLASSES
 from nusc_flowgt.geometry import inv_transform, matmul
 from nusc_flowgt.gt import center_displacement
@@ -123,53 +123,21 @@ def extract_entries(sample: Sample, min_points: int = 5) -> EntryBatch:
     Returns:
         An :class:`EntryBatch` (see there for the frames).
     """
-    m, k = len(sample.instance_tokens), sample.nsweeps
-    if m == 0:
+    k = sample.nsweeps
+    chosen = _select_entries(sample, min_points)
+    if chosen is None:
         return empty_batch(k)
-    # Work on the member points only (most points are background): index, instance, sweep of each.
-    fg = np.flatnonzero(np.asarray(sample.instance) >= 0)
-    inst = np.asarray(sample.instance)[fg].astype(np.int64)
-    sweep = np.asarray(sample.sweep_index)[fg].astype(np.int64)
-    member = sweep < k
-    fg, inst, sweep = fg[member], inst[member], sweep[member]
-    counts = np.bincount(inst * k + sweep, minlength=m * k).reshape(m, k)
-    is_det = np.array([c in DETECTION_CLASSES for c in sample.instance_class], dtype=bool)
-    keep = (np.asarray(sample.instance_annotated, bool) & is_det & ~np.asarray(sample.pasted, bool)
-            & np.isfinite(sample.boxes).all(axis=1) & (counts.sum(axis=1) >= min_points))
-    ids = np.flatnonzero(keep)
-    if ids.size == 0:
-        return empty_batch(k)
-    rank = np.full(m, -1, dtype=np.int64)
-    rank[ids] = np.arange(ids.size)
-    pt_rank = rank[inst]
-    sel = pt_rank >= 0
-    # Point indices by entry, then sweep; stable, so each sweep keeps the sample's point order.
-    order = fg[sel][np.argsort(pt_rank[sel] * k + sweep[sel], kind="stable")]
-    bounds = np.concatenate([[0], np.cumsum(counts[ids].sum(axis=1))])
-
+    ids, counts, order, bounds = chosen
     boxes = np.asarray(sample.boxes, dtype=np.float64)[ids]
     W_T_box = box_to_transform(boxes)                      # (E, 4, 4)
     box_T_W = inv_transform(W_T_box)
     rot_bw = box_T_W[:, :3, :3]                             # (E, 3, 3)
-
     pts = np.take(sample.points, order, axis=0)                 # (n, 5)
-    p_w = pts[:, :3].astype(np.float64)
-    f_w = np.take(sample.flow, order, axis=0).astype(np.float64)
-    xyz = np.empty_like(p_w)
-    flow = np.empty_like(f_w)
-    for e in range(ids.size):  # one block of contiguous points per entry
-        a, b = bounds[e], bounds[e + 1]
-        xyz[a:b] = matmul(p_w[a:b], rot_bw[e].T) + box_T_W[e, :3, 3]
-        flow[a:b] = matmul(f_w[a:b], rot_bw[e].T)
-
+    xyz, flow = _to_box_frames(pts[:, :3].astype(np.float64),
+                               np.take(sample.flow, order, axis=0).astype(np.float64), bounds, box_T_W)
     motion_w = np.asarray(sample.motions, dtype=np.float64)[ids]          # (E, K, 4, 4)
     motion = matmul(matmul(box_T_W[:, None], motion_w), W_T_box[:, None])
     bs = np.asarray(sample.boxes_sweep, dtype=np.float64)[ids]           # (E, K, 7)
-    d = bs[..., :3] - boxes[:, None, :3]
-    rel_xyz = matmul(d, np.swapaxes(rot_bw, 1, 2))
-    rel_yaw = wrap_angle(bs[..., 6] - boxes[:, None, 6])
-    box_rel = np.concatenate([rel_xyz, rel_yaw[..., None]], axis=-1)
-    box_rel[~np.isfinite(box_rel).all(axis=-1)] = np.nan
     vel = matmul(rot_bw, np.asarray(sample.velocity, np.float64)[ids, :, None])[..., 0]
 
     def strs(values: list[str]) -> NDArrayStr:
@@ -184,7 +152,7 @@ def extract_entries(sample: Sample, min_points: int = 5) -> EntryBatch:
         num_lidar_pts=np.asarray(sample.num_lidar_pts, dtype=np.int32)[ids],
         dynamic=np.asarray(sample.instance_dynamic, dtype=bool)[ids],
         displacement=center_displacement(bs[..., :3], np.isfinite(bs).all(axis=-1)).astype(np.float32),
-        box=boxes, box_rel=box_rel,
+        box=boxes, box_rel=_box_relative(bs, boxes, rot_bw),
         box_source=np.asarray(sample.box_source, dtype=np.uint8)[ids],
         motion=motion.astype(np.float32),
         motion_valid=np.asarray(sample.motion_valid, dtype=bool)[ids],
@@ -197,3 +165,64 @@ def extract_entries(sample: Sample, min_points: int = 5) -> EntryBatch:
         flow=flow.astype(np.float32),
         flow_valid=np.take(np.asarray(sample.flow_valid, dtype=bool), order),
     )
+
+
+def _select_entries(sample: Sample, min_points: int) -> tuple[NDArrayI64, NDArrayI64, NDArrayI64, NDArrayI64] | None:
+    """Which instances become entries, and their points in entry order.
+
+    Returns:
+        None without entries, else ``ids`` ``(E,)`` the instances kept (sample order), ``counts``
+        ``(M, K)`` points per instance and sweep, ``order`` ``(n,)`` the sample's point indices by
+        entry, then sweep (stable: each sweep keeps the sample's point order), and ``bounds``
+        ``(E + 1,)`` where each entry's points start in ``order``.
+    """
+    m, k = len(sample.instance_tokens), sample.nsweeps
+    if m == 0:
+        return None
+    # Work on the member points only (most points are background): index, instance, sweep of each.
+    fg = np.flatnonzero(np.asarray(sample.instance) >= 0)
+    inst = np.asarray(sample.instance)[fg].astype(np.int64)
+    sweep = np.asarray(sample.sweep_index)[fg].astype(np.int64)
+    member = sweep < k
+    fg, inst, sweep = fg[member], inst[member], sweep[member]
+    counts = np.bincount(inst * k + sweep, minlength=m * k).reshape(m, k)
+    is_det = np.array([c in DETECTION_CLASSES for c in sample.instance_class], dtype=bool)
+    keep = (np.asarray(sample.instance_annotated, bool) & is_det & ~np.asarray(sample.pasted, bool)
+            & np.isfinite(sample.boxes).all(axis=1) & (counts.sum(axis=1) >= min_points))
+    ids = np.flatnonzero(keep)
+    if ids.size == 0:
+        return None
+    rank = np.full(m, -1, dtype=np.int64)
+    rank[ids] = np.arange(ids.size)
+    pt_rank = rank[inst]
+    sel = pt_rank >= 0
+    order = fg[sel][np.argsort(pt_rank[sel] * k + sweep[sel], kind="stable")]
+    bounds = np.concatenate([[0], np.cumsum(counts[ids].sum(axis=1))])
+    return ids, counts, order, bounds
+
+
+def _to_box_frames(p_w: NDArrayF64, f_w: NDArrayF64, bounds: NDArrayI64,
+                   box_T_W: NDArrayF64) -> tuple[NDArrayF64, NDArrayF64]:
+    """Points ``(n, 3)`` and flows ``(n, 3)`` in W -> each entry's keyframe box frame (entry ``e`` owns
+    rows ``bounds[e]:bounds[e + 1]``; ``box_T_W`` ``(E, 4, 4)``); flows rotate only."""
+    xyz = np.empty_like(p_w)
+    flow = np.empty_like(f_w)
+    rot_bw = box_T_W[:, :3, :3]
+    for e in range(len(box_T_W)):  # one block of contiguous points per entry
+        a, b = bounds[e], bounds[e + 1]
+        xyz[a:b] = matmul(p_w[a:b], rot_bw[e].T) + box_T_W[e, :3, 3]
+        flow[a:b] = matmul(f_w[a:b], rot_bw[e].T)
+    return xyz, flow
+
+
+def _box_relative(bs: NDArrayF64, boxes: NDArrayF64, rot_bw: NDArrayF64) -> NDArrayF64:
+    """``(E, K, 4)`` each sweep's box ``bs`` ``(E, K, 7)`` relative to the keyframe box ``boxes`` ``(E, 7)``:
+    centre offset in the keyframe box frame (``rot_bw`` ``(E, 3, 3)``: W -> box) and wrapped yaw change;
+    NaN where the sweep has no box."""
+    d = bs[..., :3] - boxes[:, None, :3]
+    rel_xyz = matmul(d, np.swapaxes(rot_bw, 1, 2))
+    rel_yaw = wrap_angle(bs[..., 6] - boxes[:, None, 6])
+    box_rel = np.concatenate([rel_xyz, rel_yaw[..., None]], axis=-1)
+    box_rel[~np.isfinite(box_rel).all(axis=-1)] = np.nan
+    return box_rel
+
