@@ -2,7 +2,7 @@
 motions, boxes and dynamic flag of one keyframe sample.
 
 Definitions: docs/design.md section 3. What a build runs, per keyframe sample
-(:func:`nusc_flowgt.build.compute_sample_arrays`):
+(:func:`nusc_flowgt.build.scene.compute_sample_arrays`):
 
 * :func:`plan_sample_gt` - everything that depends on the boxes alone: boxes in W
   (:func:`~nusc_flowgt.gt._kernels.poses_in_frame`),
