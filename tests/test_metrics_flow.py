@@ -8,15 +8,14 @@ import numpy as np
 import pytest
 
 from nusc_flowgt.constants import DETECTION_CLASSES, Segment
+from nusc_flowgt.metrics.flow_accumulator import FlowAccumulator, evaluate_flow
 from nusc_flowgt.metrics.flow import (
     AV2_REL_EPS,
     CLASS_GROUP_OF,
     REL_EPS,
     SPEED_BUCKET_EDGES,
     ClassGroup,
-    FlowAccumulator,
     FlowMetric,
-    evaluate_flow,
     point_class_group,
     point_errors,
     point_speed,

@@ -21,15 +21,14 @@ from nusc_flowgt.metrics.flow import (
     Av2ThreeWayEPE,
     BucketedEPE,
     ClassGroup,
-    FlowAccumulator,
     FlowMetric,
     FlowMetrics,
     PointSetMetrics,
-    evaluate_flow,
     point_class_group,
     point_errors,
     point_speed,
 )
+from nusc_flowgt.metrics.flow_accumulator import FlowAccumulator, evaluate_flow
 
 __all__ = [
     "AV2_BOX_HALF_SIZE", "AV2_DYNAMIC_SPEED", "AV2_REL_EPS", "BUCKET_REFERENCE_LAG", "CLASS_GROUP_OF",
