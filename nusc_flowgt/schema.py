@@ -24,6 +24,8 @@ if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
     import xxhash
+    import zarr
+    import zarr.storage
 
 SCHEMA_VERSION = "3"
 MANIFEST_NAME = "manifest.json"
@@ -226,17 +228,28 @@ def _check_classes(table: Any, rel: str) -> list[str]:
     return problems
 
 
-def _check_shard(out: Path, entry: dict[str, Any], nsweeps: int, rows: list[dict[str, Any]]) -> list[str]:
+def open_zipped_group(path: Path, rel: str) -> tuple["zarr.storage.ZipStore", "zarr.Group"] | str:
+    """``path`` opened read-only as a zipped Zarr group (the store to close, the group), or the
+    problem line (``rel: cannot be opened ...``) when it cannot be."""
     import zarr
     import zarr.storage
 
+    try:
+        store = zarr.storage.ZipStore(path, mode="r")
+        return store, zarr.open_group(store, mode="r")
+    except Exception as err:  # noqa: BLE001 - any failure is a problem to report
+        return f"{rel}: cannot be opened as a zipped Zarr group ({err})"
+
+
+def _check_shard(out: Path, entry: dict[str, Any], nsweeps: int, rows: list[dict[str, Any]]) -> list[str]:
+    import zarr
+
     rel = entry["path"]
     problems: list[str] = []
-    try:
-        store = zarr.storage.ZipStore(out / rel, mode="r")
-        group = zarr.open_group(store, mode="r")
-    except Exception as err:  # noqa: BLE001
-        return [f"{rel}: cannot be opened as a zipped Zarr group ({err})"]
+    opened = open_zipped_group(out / rel, rel)
+    if isinstance(opened, str):
+        return [opened]
+    store, group = opened
     try:
         attrs: dict[str, Any] = dict(group.attrs)     # values checked against the schema just below
         if attrs.get("format") != SHARD_FORMAT or attrs.get("schema_version") != SCHEMA_VERSION:

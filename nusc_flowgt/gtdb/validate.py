@@ -16,7 +16,7 @@ from nusc_flowgt.gtdb.reader import mmap_point_arrays, SegmentedArray
 from nusc_flowgt.gtdb.store import (FLOW_CHECK_TOL_M, GTDB_DIR, GTDB_FORMAT, INDEX_NAME, MANIFEST_NAME, POINTS_NAME,
                                     column_numpy, gtdb_arrays, gtdb_dir, index_arrow_schema)
 from nusc_flowgt.schema import (DIGEST, SCHEMA_VERSION, file_digest, json_field_problems, load_schema,
-                                read_json_object)
+                                open_zipped_group, read_json_object)
 
 _REL = GTDB_DIR
 
@@ -106,14 +106,12 @@ def _check_point_arrays(root: Path, table: pa.Table, k: int, total: int, shard_r
     """The point arrays open in zarr with the schema's dtypes and shapes, map into memory, and hold
     what the index says (:func:`_check_points`)."""
     import zarr
-    import zarr.storage
 
     problems: list[str] = []
-    try:
-        store = zarr.storage.ZipStore(root / POINTS_NAME, mode="r")
-        group = zarr.open_group(store, mode="r")
-    except Exception as err:  # noqa: BLE001
-        return [f"{_REL}/{POINTS_NAME}: cannot be opened as a zipped Zarr group ({err})"]
+    opened = open_zipped_group(root / POINTS_NAME, f"{_REL}/{POINTS_NAME}")
+    if isinstance(opened, str):
+        return [opened]
+    store, group = opened
     try:
         arrays: dict[str, Any] = {}
         for spec in gtdb_arrays():
