@@ -326,7 +326,7 @@ def main() -> None:
           "for its reads and writes, which the build pays too)")
     print("  per round, ms/sample wall: build " + " ".join(f"{r.wall / n * 1e3:.1f}" for r in runs)
           + " | floor " + " ".join(f"{f[0] / n * 1e3:.1f}" for f in floor_runs))
-    print("  against the floor of stops 12-14 (each shard written whole after its reads, then fsynced): "
+    print("  against the whole-shard floor (each shard written whole after its reads, then fsynced): "
           f"{plain_floor:.2f}x "
           "(floor " + " ".join(f"{f[0] / n * 1e3:.1f}" for f in plain_runs) + " ms/sample)")
     print(f"shard / input bytes   : {ratio_bytes:6.3f}    (target <= 0.75; {c.shard_bytes / 1e6:.1f} MB / "

@@ -23,7 +23,7 @@ import time
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import IO, Any, Callable
 
 import numpy as np
 import torch
@@ -259,6 +259,31 @@ def _start_training(cfg: FlowDetConfig, n_samples: int, ctx: DistContext, dev: t
     return _Training(model, net, optimizer, scheduler, TrainProgress(), spe, total), sync_bn
 
 
+class _MetricsLog:
+    """``metrics.jsonl`` lines (one per step, one per finished epoch) and the progress bar's losses."""
+
+    def __init__(self, file: IO[str], bar: Any, task: Any) -> None:
+        self.file, self.bar, self.task = file, bar, task
+        self.t0 = time.time()
+
+    def _write(self, rec: dict[str, Any]) -> None:
+        self.file.write(json.dumps(rec) + "\n")
+        self.file.flush()
+
+    def step(self, state: TrainProgress, logs: dict[str, float], lr: float, grad_norm: float) -> None:
+        """After an optimizer step: its position, learning rate, gradient norm, time and losses."""
+        self._write({"event": "step", "epoch": state.epoch, "step": state.step_in_epoch,
+                     "global_step": state.global_step, "lr": lr, "grad_norm": grad_norm,
+                     "time_s": round(time.time() - self.t0, 3), **logs})
+        self.bar.update(self.task, advance=1, losses=" ".join(
+            f"{k}={logs[k]:.3f}" for k in ("total", "heatmap", "box", "offset", "seg_ce") if k in logs))
+
+    def epoch(self, state: TrainProgress, means: dict[str, float]) -> None:
+        """After the epoch ``state.epoch - 1`` ended: the mean of each loss over its steps."""
+        self._write({"event": "epoch", "epoch": state.epoch - 1, "global_step": state.global_step,
+                     "time_s": round(time.time() - self.t0, 3), **means})
+
+
 def _train(cfg: FlowDetConfig, source: SampleSource, run_dir: str | Path, *, device: str,
            resume: bool, max_steps: int | None, gt_sampler: GTSampler | None,
            progress: bool) -> TrainProgress:
@@ -314,35 +339,24 @@ def _train(cfg: FlowDetConfig, source: SampleSource, run_dir: str | Path, *, dev
         ctx.barrier()                          # the checkpoint exists before any rank goes on
 
     tr.model.train()
-    t0 = time.time()
     log_path = run.metrics if ctx.is_main else Path(os.devnull)   # rank 0 logs
     with progress_bar(enabled=progress and ctx.is_main, unit="steps", fields=("losses",)) as bar, \
-            log_path.open("a") as log:
-        task = bar.add_task("train", total=tr.total_steps, completed=tr.state.global_step, losses="")
-
-        def on_step(logs: dict[str, float], lr: float, grad_norm: float) -> None:
-            log.write(json.dumps({"event": "step", "epoch": tr.state.epoch, "step": tr.state.step_in_epoch,
-                                  "global_step": tr.state.global_step, "lr": lr, "grad_norm": grad_norm,
-                                  "time_s": round(time.time() - t0, 3), **logs}) + "\n")
-            log.flush()
-            bar.update(task, advance=1, losses=" ".join(
-                f"{k}={logs[k]:.3f}" for k in ("total", "heatmap", "box", "offset", "seg_ce") if k in logs))
-
+            log_path.open("a") as log_file:
+        log = _MetricsLog(log_file, bar, bar.add_task("train", total=tr.total_steps,
+                                                      completed=tr.state.global_step, losses=""))
         while tr.state.epoch < tc.epochs and (max_steps is None or tr.state.global_step < max_steps):
             dataset.set_epoch(tr.state.epoch)
             sampler.set_epoch(tr.state.epoch, start=tr.state.step_in_epoch * tc.batch_size)
             loader = DataLoader(dataset, batch_size=tc.batch_size, sampler=sampler, collate_fn=collate,
                                 num_workers=tc.num_workers, pin_memory=dev.type == "cuda",
                                 generator=torch.Generator().manual_seed(tc.seed + tr.state.epoch))
-            means = _train_epoch(tr, loader, criterion, cfg, ctx, dev, max_steps, on_step)
+            means = _train_epoch(tr, loader, criterion, cfg, ctx, dev, max_steps,
+                                 lambda logs, lr, gn: log.step(tr.state, logs, lr, gn))
             finished = tr.state.step_in_epoch >= tr.steps_per_epoch
             if finished:
                 tr.state.epoch += 1
                 tr.state.step_in_epoch = 0
-                log.write(json.dumps({"event": "epoch", "epoch": tr.state.epoch - 1,
-                                      "global_step": tr.state.global_step, "time_s": round(time.time() - t0, 3),
-                                      **means}) + "\n")
-                log.flush()
+                log.epoch(tr.state, means)
             save(epoch_file=finished)
     ctx.broadcast_buffers(tr.model)            # every rank ends with rank 0's BatchNorm statistics
     return tr.state

@@ -1,4 +1,4 @@
-"""build-infos robustness (issue 3): preflight, skip-invalid, bad inputs, config clash, NaN points,
+"""build-infos robustness: preflight, skip-invalid, bad inputs, config clash, NaN points,
 SIGKILL + resume byte identity, workers 1 vs 2, validate catching damage."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""flowdet training under torchrun (issue 7): 2 processes, gloo, CPU.
+"""flowdet training under torchrun: 2 processes, gloo, CPU.
 
 Both ranks hold identical parameters (and BatchNorm statistics) after training on different
 samples, rank 0 alone writes the run folder, and a checkpoint written mid-epoch by a 2-process run

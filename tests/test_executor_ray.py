@@ -1,4 +1,4 @@
-"""The task executors (issue 7): Ray builds equal local builds byte for byte, with the same resume and checksums.
+"""The task executors: Ray builds equal local builds byte for byte, with the same resume and checksums.
 
 The Ray tests run on a local Ray instance with 2 CPUs (``ray.init(num_cpus=2)``), started once for
 the module; they are skipped only where Ray is not installed (it is the optional extra ``.[ray]``).

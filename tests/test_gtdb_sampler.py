@@ -1,4 +1,4 @@
-"""SequenceGTSampler on hand-made samples with known trajectories (issue 4, Tests)."""
+"""SequenceGTSampler on hand-made samples with known trajectories."""
 from __future__ import annotations
 
 import numpy as np
