@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Sequence
@@ -14,6 +14,16 @@ import pyarrow as pa
 from nusc_flowgt import __version__
 from nusc_flowgt.build.config import BuildConfig
 from nusc_flowgt.schema import BUILD_FORMAT, DIGEST, SCHEMA_VERSION
+
+
+def _record(entry: Any) -> dict[str, Any]:
+    """A manifest record of a dataclass: its fields in declaration order (the order written), ``digest``
+    under the name :data:`~nusc_flowgt.schema.DIGEST`, tuples as lists."""
+    out: dict[str, Any] = {}
+    for f in fields(entry):
+        value = getattr(entry, f.name)
+        out[DIGEST if f.name == "digest" else f.name] = list(value) if isinstance(value, tuple) else value
+    return out
 
 
 @dataclass(frozen=True)
@@ -34,10 +44,7 @@ class ShardEntry:
 
     def to_json(self) -> dict[str, Any]:
         """The manifest's record (key order as written)."""
-        return {"scene": self.scene, "split": self.split, "path": self.path, DIGEST: self.digest,
-                "bytes": self.bytes, "samples": self.samples, "points": self.points, "instances": self.instances,
-                "dropped_nan_points": self.dropped_nan_points, "input_bytes": self.input_bytes,
-                "skip": list(self.skip)}
+        return _record(self)
 
 
 @dataclass(frozen=True)
@@ -51,7 +58,7 @@ class InfosEntry:
 
     def to_json(self) -> dict[str, Any]:
         """The manifest's record (key order as written)."""
-        return {"split": self.split, "path": self.path, DIGEST: self.digest, "samples": self.samples}
+        return _record(self)
 
 
 @dataclass(frozen=True)
@@ -69,7 +76,7 @@ class SkippedSample:
 
     def to_json(self) -> dict[str, Any]:
         """The manifest's record (key order as written)."""
-        return {"token": self.token, "scene": self.scene, "problems": list(self.problems)}
+        return _record(self)
 
 
 @dataclass(frozen=True)
@@ -94,9 +101,7 @@ class BuildCounts:
 
     def to_json(self) -> dict[str, int]:
         """The manifest's record (key order as written)."""
-        return {"scenes": self.scenes, "samples": self.samples, "points": self.points, "instances": self.instances,
-                "dropped_nan_points": self.dropped_nan_points, "skipped_samples": self.skipped_samples,
-                "input_bytes": self.input_bytes, "shard_bytes": self.shard_bytes}
+        return _record(self)
 
 
 @dataclass(frozen=True)
