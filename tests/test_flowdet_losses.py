@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -137,20 +138,29 @@ def _weighted_total(cfg: FlowDetConfig, logs: dict[str, float]) -> float:
             + lc.w_obj_rotation * logs["obj_rotation"] + lc.w_obj_reconstruction * logs["obj_reconstruction"])
 
 
-def test_total_loss_is_the_weighted_sum_and_backpropagates() -> None:
-    rng = np.random.default_rng(1)
+def _forward(seed: int) -> tuple[FlowDetConfig, FlowDet, Any, Any]:
+    """The tiny config, a model in training mode, its output and the batch of two samples (``seed``)."""
+    rng = np.random.default_rng(seed)
     batch = collate([make_synthetic_sample(rng, token="a"), make_synthetic_sample(rng, token="b")])
     cfg = tiny_config()
     model = FlowDet(cfg).train()
-    out = model(batch)
+    return cfg, model, model(batch), batch
+
+
+def _offset_by_hand(out: Any, batch: Any, segment: int, beta: float) -> float:
+    """The offset term by hand: mean over the flow-valid points of ``segment`` of sum_xyz smooth-L1(o, flow)."""
+    rows = out.point_rows
+    sel = (batch.segment[rows] == segment) & batch.flow_valid[rows]
+    assert sel.sum() > 0
+    return float(smooth_l1(out.offset[sel], batch.flow[rows][sel], beta).sum(1).mean())
+
+
+def test_total_loss_is_the_weighted_sum_and_backpropagates() -> None:
+    cfg, model, out, batch = _forward(1)
     total, logs = FlowDetLoss(cfg)(model, out, batch)
-    lc = cfg.loss
     assert logs["total"] == pytest.approx(_weighted_total(cfg, logs), rel=1e-5)
     # offset term: mean over GT-dynamic points of sum_xyz smooth-L1(o, flow)
-    rows = out.point_rows
-    dyn = (batch.segment[rows] == 2) & batch.flow_valid[rows]
-    manual = smooth_l1(out.offset[dyn], batch.flow[rows][dyn], lc.smooth_l1_beta).sum(1).mean()
-    assert logs["offset"] == pytest.approx(manual.item(), rel=1e-5)
+    assert logs["offset"] == pytest.approx(_offset_by_hand(out, batch, 2, cfg.loss.smooth_l1_beta), rel=1e-5)
     total.backward()
     grads = [p.grad for p in model.parameters() if p.requires_grad]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
@@ -159,19 +169,12 @@ def test_total_loss_is_the_weighted_sum_and_backpropagates() -> None:
 
 
 def test_offset_term_on_static_foreground_points_is_weighted_in_only_when_asked() -> None:
-    rng = np.random.default_rng(2)
-    batch = collate([make_synthetic_sample(rng, token="a"), make_synthetic_sample(rng, token="b")])
-    cfg = tiny_config()
-    model = FlowDet(cfg).train()
-    out = model(batch)
+    cfg, model, out, batch = _forward(2)
     _, logs = FlowDetLoss(cfg)(model, out, batch)
     assert "offset_static" not in logs            # default: dynamic points only
     cfg.loss.w_offset_static = 2.5
     total, logs = FlowDetLoss(cfg)(model, out, batch)
-    rows = out.point_rows
-    static = (batch.segment[rows] == 1) & batch.flow_valid[rows]
-    assert static.sum() > 0
-    manual = smooth_l1(out.offset[static], batch.flow[rows][static], cfg.loss.smooth_l1_beta).sum(1).mean()
-    assert logs["offset_static"] == pytest.approx(manual.item(), rel=1e-5)
+    assert logs["offset_static"] == pytest.approx(_offset_by_hand(out, batch, 1, cfg.loss.smooth_l1_beta),
+                                                  rel=1e-5)
     assert logs["total"] == pytest.approx(_weighted_total(cfg, logs) + 2.5 * logs["offset_static"], rel=1e-5)
     total.backward()
