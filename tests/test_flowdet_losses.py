@@ -152,7 +152,7 @@ def _offset_by_hand(out: Any, batch: Any, segment: int, beta: float) -> float:
     rows = out.point_rows
     sel = (batch.segment[rows] == segment) & batch.flow_valid[rows]
     assert sel.sum() > 0
-    return float(smooth_l1(out.offset[sel], batch.flow[rows][sel], beta).sum(1).mean())
+    return smooth_l1(out.offset[sel], batch.flow[rows][sel], beta).sum(1).mean().item()
 
 
 def test_total_loss_is_the_weighted_sum_and_backpropagates() -> None:
